@@ -1,0 +1,146 @@
+"""``armlab`` command line. Each subcommand is a function ``cmd_NAME(args) -> exit code``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+from . import params as P
+from .controllers import CONTROLLERS
+from .plant import ModelError
+
+EXIT_USAGE = 2
+
+
+def _fail(message: str) -> int:
+    print(f"armlab: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _add_values_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", help="named parameter set (see `armlab presets`)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE",
+                   help="override one parameter (repeatable; see `armlab params`)")
+    p.add_argument("--model", help="MJCF path (default: models/elbow.xml)")
+
+
+def resolve_values(args) -> dict[str, float]:
+    """Defaults, then the preset, then each --set; raises ParamError with a one-line message."""
+    layers = []
+    if getattr(args, "preset", None):
+        try:
+            from .presets import preset_values
+        except ImportError:
+            raise P.ParamError("presets are not available in this build") from None
+        layers.append(preset_values(args.preset))
+    layers.append(dict(P.parse_assignment(s) for s in args.sets))
+    return P.resolve(*layers)
+
+
+def cmd_params(args) -> int:
+    print(P.table())
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .trial import run_trial
+
+    if args.controller not in CONTROLLERS:
+        return _fail(f"unknown controller '{args.controller}'; choose from {', '.join(CONTROLLERS)}")
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        return _fail(f"--duration must be a positive number of seconds, got {args.duration}")
+    values = resolve_values(args)
+    t0 = time.perf_counter()
+    trial = run_trial(values, args.controller, args.duration, args.model, record_every=args.every)
+    wall = time.perf_counter() - t0
+    if args.csv:
+        trial.write_csv(args.csv)
+    summary = run_summary(trial)
+    summary["wall_time_s"] = round(wall, 4)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for k, v in summary.items():
+            if k != "parameters":
+                print(f"{k}: {v}")
+    return 0
+
+
+def run_summary(trial) -> dict:
+    """What ``armlab run --json`` prints: controller, parameters, outcome and metrics."""
+    out = {
+        "controller": trial.controller,
+        "parameters": trial.values,
+        "final_angle_deg": trial.final_angle_deg,
+        "diverged": trial.diverged,
+        "message": trial.message,
+    }
+    try:
+        from .metrics import trial_metrics
+    except ImportError:
+        return out
+    out.update(trial_metrics(trial))
+    return out
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    return run_bench(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="armlab", description="muscle-driven robotic arm lab")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    sub.add_parser("params", help="list every tunable parameter").set_defaults(func=cmd_params)
+
+    run = sub.add_parser("run", help="run one headless trial")
+    run.add_argument("--controller", default="constant", help=f"one of: {', '.join(CONTROLLERS)}")
+    run.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
+    _add_values_args(run)
+    run.add_argument("--csv", help="write the trace here, one row per --every steps")
+    run.add_argument("--every", type=int, default=1, help="record every N steps (default 1)")
+    run.add_argument("--json", action="store_true", help="print one JSON object")
+    run.set_defaults(func=cmd_run)
+
+    bench = sub.add_parser("bench", help="time armlab's step against MuJoCo's native muscle")
+    bench.add_argument("--steps", type=int, default=20000, help="steps per timed block")
+    bench.add_argument("--rounds", type=int, default=7, help="interleaved rounds")
+    bench.add_argument("--json", action="store_true")
+    bench.set_defaults(func=cmd_bench)
+
+    for register in _extensions():
+        register(sub)
+    return ap
+
+
+def _extensions():
+    """Subcommands defined beside their feature (presets, reproduce, serve, ...)."""
+    out = []
+    for mod in ("presets", "reproduce", "lab.cli", "sweep"):
+        try:
+            module = __import__(f"armlab.{mod}", fromlist=["register_cli"])
+        except ImportError:
+            continue
+        if hasattr(module, "register_cli"):
+            out.append(module.register_cli)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if getattr(args, "every", 1) < 1:
+        return _fail("--every must be at least 1")
+    try:
+        return args.func(args)
+    except (P.ParamError, ModelError) as exc:
+        return _fail(str(exc))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+"""Thelen 2003 musculotendon model, as OpenSim's ``Thelen2003Muscle`` implements it.
+
+Every curve is a pure function of normalized quantities (lengths in optimal fiber lengths L0,
+strains dimensionless, forces in max isometric force F0, velocities in Vmax·L0). Scalar math
+with :mod:`math` on purpose: two muscles per step, where numpy's per-call overhead would
+dominate. ``MuscleModel.evaluate`` is the one hot-path function; it calls nothing but ``math``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from scipy.optimize import brentq
+
+# --- Constants of the model (Thelen 2003; OpenSim Thelen2003Muscle defaults) -----------------
+FL_SHAPE_GAMMA = 0.45  # active force-length Gaussian width (Thelen eq. 3, OpenSim FlShape)
+PE_SHAPE_KPE = 5.0  # passive force-length exponential shape (OpenSim KshapePassive)
+PE_STRAIN_AT_F0 = 0.6  # fiber strain at which passive force equals F0 (OpenSim FmaxMuscleStrain)
+TENDON_K_TOE = 3.0  # tendon toe-region exponential shape (Thelen eq. 1, OpenSim)
+TENDON_F_TOE = 0.33  # normalized tendon force at the end of the toe region (OpenSim)
+FV_AF = 0.25  # force-velocity shape factor Af (OpenSim Af)
+FV_FLEN = 1.4  # max normalized eccentric force Flen (OpenSim Flen)
+FV_LINEAR_THRESHOLD = 0.95  # fraction of the eccentric asymptote where extrapolation starts
+MIN_ACTIVATION = 0.01  # OpenSim minimum_activation
+MAX_PENNATION = math.acos(0.1)  # OpenSim maximum_pennation_angle (rad)
+MIN_FIBER_FRACTION_UNPENNATED = 0.01  # minimum fiber length / L0 when alpha0 = 0
+
+_E_KTOE = math.exp(TENDON_K_TOE)
+_E_KPE_M1 = math.exp(PE_SHAPE_KPE) - 1.0
+
+
+# --- Curves -------------------------------------------------------------------------------------
+def active_force_length(l_norm: float) -> float:
+    """fL(l̃) = exp(−(l̃ − 1)²/γ); l̃ = lM/L0."""
+    return math.exp(-((l_norm - 1.0) ** 2) / FL_SHAPE_GAMMA)
+
+
+def passive_force_length(l_norm: float) -> float:
+    """fPE(l̃): zero below optimal length, exponential above; fPE(1 + ε0M) = 1."""
+    if l_norm <= 1.0:
+        return 0.0
+    return (math.exp(PE_SHAPE_KPE * (l_norm - 1.0) / PE_STRAIN_AT_F0) - 1.0) / _E_KPE_M1
+
+
+def tendon_toe_strain(strain_at_f0: float) -> float:
+    """ε_toe = 99·ε0T·e³/(166e³ − 67): strain where the toe region ends (Thelen eq. 1)."""
+    return 99.0 * strain_at_f0 * _E_KTOE / (166.0 * _E_KTOE - 67.0)
+
+
+def tendon_linear_stiffness(strain_at_f0: float) -> float:
+    """k_lin = 0.67/(ε0T − ε_toe): slope of the linear region, in F0 per unit strain."""
+    return (1.0 - TENDON_F_TOE) / (strain_at_f0 - tendon_toe_strain(strain_at_f0))
+
+
+def tendon_force_length(strain: float, strain_at_f0: float) -> float:
+    """fT(ε): 0 when slack, exponential toe up to ε_toe, linear above; fT(ε0T) = 1."""
+    if strain <= 0.0:
+        return 0.0
+    toe = tendon_toe_strain(strain_at_f0)
+    if strain <= toe:
+        return TENDON_F_TOE * (math.exp(TENDON_K_TOE * strain / toe) - 1.0) / (_E_KTOE - 1.0)
+    return tendon_linear_stiffness(strain_at_f0) * (strain - toe) + TENDON_F_TOE
+
+
+def pennation_angle(fiber_length: float, thickness: float) -> float:
+    """α = asin(h/lM) for a constant-thickness parallelogram, capped at acos(0.1). rad."""
+    if thickness <= 0.0:
+        return 0.0
+    s = thickness / fiber_length
+    return MAX_PENNATION if s >= math.sin(MAX_PENNATION) else math.asin(s)
+
+
+def fiber_velocity_norm(activation: float, f_l: float, f_active: float) -> float:
+    """Normalized fiber velocity ṽ (units of Vmax·L0) from Thelen eqs. 6-7 (OpenSim calcdlceN).
+
+    ``f_active`` = a·fL·fV is the normalized active fiber force the tendon demands. Outside
+    0 < F < 0.95·a·fL·Flen the curve is extended linearly from its last valid point.
+    """
+    afl = activation * f_l
+    scale = 0.25 + 0.75 * activation
+    upper = FV_LINEAR_THRESHOLD * FV_FLEN * afl
+    if 0.0 < f_active < upper:
+        if f_active <= afl:
+            b = afl + f_active / FV_AF
+        else:
+            b = (2.0 + 2.0 / FV_AF) * (afl * FV_FLEN - f_active) / (FV_FLEN - 1.0)
+        return scale * (f_active - afl) / b
+    if f_active <= 0.0:
+        f0, b, db = 0.0, afl, 1.0 / FV_AF
+    else:
+        f0 = upper
+        b = (2.0 + 2.0 / FV_AF) * (afl * FV_FLEN - f0) / (FV_FLEN - 1.0)
+        db = -(2.0 + 2.0 / FV_AF) / (FV_FLEN - 1.0)
+    v0 = scale * (f0 - afl) / b
+    slope = scale / b - scale * (f0 - afl) / (b * b) * db
+    return v0 + slope * (f_active - f0)
+
+
+def activation_rate(excitation: float, activation: float, tau_act: float, tau_deact: float) -> float:
+    """da/dt (1/s): τ = τ_act(0.5 + 1.5a) rising, τ_deact/(0.5 + 1.5a) falling (Thelen eq. 1)."""
+    if excitation > activation:
+        return (excitation - activation) / (tau_act * (0.5 + 1.5 * activation))
+    return (excitation - activation) * (0.5 + 1.5 * activation) / tau_deact
+
+
+# --- One muscle ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MuscleParams:
+    """Parameters of one musculotendon unit; names follow OpenSim."""
+
+    max_isometric_force: float  # F0, N
+    optimal_fiber_length: float  # L0, m
+    tendon_slack_length: float  # Ls, m
+    pennation_angle_deg: float  # α0 at optimal fiber length, deg
+    max_contraction_velocity: float = 10.0  # Vmax, L0/s
+    tendon_strain_at_max_force: float = 0.04  # ε0T
+    tau_act_s: float = 0.05
+    tau_deact_s: float = 0.10
+
+
+class MuscleModel:
+    """Derived constants of one muscle and its state derivatives."""
+
+    def __init__(self, p: MuscleParams):
+        if p.max_isometric_force < 0 or p.optimal_fiber_length <= 0 or p.tendon_slack_length <= 0:
+            raise ValueError(f"muscle parameters must be positive: {p}")
+        self.params = p
+        self.f0 = p.max_isometric_force
+        self.l0 = p.optimal_fiber_length
+        self.ls = p.tendon_slack_length
+        self.vmax_ms = p.max_contraction_velocity * p.optimal_fiber_length
+        self.thickness = p.optimal_fiber_length * math.sin(math.radians(p.pennation_angle_deg))
+        self.min_fiber_length = (
+            self.thickness / math.sin(MAX_PENNATION)
+            if self.thickness > 0
+            else MIN_FIBER_FRACTION_UNPENNATED * p.optimal_fiber_length
+        )
+        self.strain0 = p.tendon_strain_at_max_force
+        self.toe = tendon_toe_strain(self.strain0)
+        self.klin = tendon_linear_stiffness(self.strain0)
+        self.tau_act = p.tau_act_s
+        self.tau_deact = p.tau_deact_s
+
+    def evaluate(self, a: float, lm: float, lmt: float) -> tuple[float, float, float, float]:
+        """Equilibrium-tendon state at (activation, fiber length m, MTU length m).
+
+        Returns (tendon force N, fiber velocity m/s, pennation rad, tendon length m). Inlined
+        copies of the curves above, because this runs twice per 1 ms step; tests hold it to them.
+        """
+        h = self.thickness
+        if h > 0.0:
+            s = h / lm
+            alpha = MAX_PENNATION if s >= 0.99498743710662 else math.asin(s)
+            cos_a = math.cos(alpha)
+        else:
+            alpha, cos_a = 0.0, 1.0
+        lt = lmt - lm * cos_a
+        strain = lt / self.ls - 1.0
+        if strain <= 0.0:
+            ft = 0.0
+        elif strain <= self.toe:
+            ft = TENDON_F_TOE * (math.exp(TENDON_K_TOE * strain / self.toe) - 1.0) / (_E_KTOE - 1.0)
+        else:
+            ft = self.klin * (strain - self.toe) + TENDON_F_TOE
+        ln = lm / self.l0
+        fl = math.exp(-((ln - 1.0) ** 2) / FL_SHAPE_GAMMA)
+        fpe = (math.exp(PE_SHAPE_KPE * (ln - 1.0) / PE_STRAIN_AT_F0) - 1.0) / _E_KPE_M1 if ln > 1.0 else 0.0
+        v_norm = fiber_velocity_norm(a, fl, ft / cos_a - fpe)
+        return ft * self.f0, v_norm * self.vmax_ms, alpha, lt
+
+    def activation_rate(self, u: float, a: float) -> float:
+        return activation_rate(u, a, self.tau_act, self.tau_deact)
+
+    def static_residual(self, a: float, lm: float, lmt: float) -> float:
+        """fT(lT) − (a·fL + fPE)·cos α: zero where the fiber at rest balances the tendon."""
+        alpha = pennation_angle(lm, self.thickness)
+        cos_a = math.cos(alpha)
+        ft = tendon_force_length((lmt - lm * cos_a) / self.ls - 1.0, self.strain0)
+        ln = lm / self.l0
+        return ft - (a * active_force_length(ln) + passive_force_length(ln)) * cos_a
+
+    def static_fiber_length(self, a: float, lmt: float) -> float:
+        """Fiber length (m) at which the muscle is in static equilibrium (ṽ = 0) at MTU length lmt."""
+        lo = self.min_fiber_length
+        width = lmt - self.ls  # fiber's projection along the tendon when the tendon is just slack
+        if width <= 0.0:
+            return max(lo, self.thickness)
+        hi = math.hypot(width, self.thickness)
+        if hi <= lo:
+            return lo
+        f_lo = self.static_residual(a, lo, lmt)
+        if f_lo <= 0.0:
+            return lo
+        return brentq(lambda lm: self.static_residual(a, lm, lmt), lo, hi, xtol=1e-12, rtol=1e-12)
+
+    def static_tendon_force(self, a: float, lmt: float) -> float:
+        """Tendon force (N) of the muscle at rest at MTU length lmt and activation a."""
+        lm = self.static_fiber_length(a, lmt)
+        alpha = pennation_angle(lm, self.thickness)
+        return self.f0 * tendon_force_length((lmt - lm * math.cos(alpha)) / self.ls - 1.0, self.strain0)

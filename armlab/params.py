@@ -1,0 +1,127 @@
+"""Every tunable parameter, declared once.
+
+The CLI flags (``--set NAME=VALUE``), ``armlab params``, the lab's sliders, the presets and the
+parameter JSON are all derived from :data:`PARAMS`; adding a parameter is one line here.
+Names follow OpenSim where it has one; units are in the name where they are not SI.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Mapping
+
+
+class ParamError(ValueError):
+    """A parameter name or value that cannot be used; the message is one line for the user."""
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    unit: str  # "-" for dimensionless
+    lo: float
+    hi: float
+    default: float
+    description: str
+    group: str  # which panel / controller the parameter belongs to
+    step: float = 0.0  # slider resolution; 0 = derived from the range
+
+    @property
+    def resolution(self) -> float:
+        if self.step:
+            return self.step
+        span = self.hi - self.lo
+        return 10 ** math.floor(math.log10(span / 1000.0)) if span > 0 else 1.0
+
+    @property
+    def range_text(self) -> str:
+        return f"[{self.lo:g}, {self.hi:g}]"
+
+
+def _muscle(prefix: str, f0: float, l0: float, ls: float, penn_deg: float, who: str) -> list[Param]:
+    g = f"muscle.{prefix}"
+    return [
+        Param(f"{prefix}.max_isometric_force", "N", 0.0, 5000.0, f0, f"F0 of the {who}", g, 0.01),
+        Param(f"{prefix}.optimal_fiber_length", "m", 0.01, 0.5, l0, f"L0, fiber length of peak active force ({who})", g, 0.0001),
+        Param(f"{prefix}.tendon_slack_length", "m", 0.01, 0.5, ls, f"Ls, tendon length where it starts to bear force ({who})", g, 0.0001),
+        Param(f"{prefix}.pennation_angle_deg", "deg", 0.0, 60.0, penn_deg, f"fiber pennation at optimal length ({who})", g, 0.01),
+        Param(f"{prefix}.max_contraction_velocity", "L0/s", 1.0, 100.0, 10.0, f"Vmax, maximum shortening speed ({who})", g, 0.1),
+        Param(f"{prefix}.tendon_strain_at_max_force", "-", 0.01, 0.2, 0.04, f"ε0T, tendon strain at F0 ({who})", g, 0.001),
+    ]
+
+
+PARAMS: tuple[Param, ...] = (
+    # trial
+    Param("target_deg", "deg", 0.0, 130.0, 75.0, "target elbow angle q* (0 = forearm hanging)", "target", 0.1),
+    Param("initial_deg", "deg", 0.0, 130.0, 0.0, "elbow angle at the start of a trial", "target", 0.1),
+    # plant
+    Param("friction_loss", "N·m", 0.0, 5.0, 0.1, "dry friction on the elbow hinge (MuJoCo frictionloss)", "plant", 0.001),
+    Param("payload_kg", "kg", 0.0, 10.0, 0.0, "mass held in the hand", "plant", 0.01),
+    # activation dynamics (both muscles)
+    Param("tau_act_s", "s", 0.005, 0.5, 0.05, "activation time constant (paper: 50 ms)", "activation", 0.001),
+    Param("tau_deact_s", "s", 0.005, 1.0, 0.10, "deactivation time constant (paper: 100 ms)", "activation", 0.001),
+    Param("antagonist_activation", "-", 0.01, 1.0, 0.10, "extensor activation a_ant held by the EPC family", "activation", 0.001),
+    # muscles (OpenSim Arm26: brachialis as flexor, triceps long head as extensor)
+    *_muscle("flexor", 987.26, 0.0858, 0.0535, 0.0, "flexor"),
+    *_muscle("extensor", 798.52, 0.134, 0.143, math.degrees(0.2094), "extensor"),
+    # controller `constant`
+    Param("constant.flexor", "-", 0.0, 1.0, 0.2, "fixed flexor excitation", "constant", 0.001),
+    Param("constant.extensor", "-", 0.0, 1.0, 0.1, "fixed extensor excitation", "constant", 0.001),
+)
+
+BY_NAME: dict[str, Param] = {p.name: p for p in PARAMS}
+assert len(BY_NAME) == len(PARAMS), "duplicate parameter name"
+
+
+def defaults() -> dict[str, float]:
+    return {p.name: p.default for p in PARAMS}
+
+
+def check_value(name: str, value: object) -> float:
+    """The value as float if ``name`` is declared and ``value`` is a finite number in range."""
+    p = BY_NAME.get(name)
+    if p is None:
+        raise ParamError(f"unknown parameter '{name}' (see `armlab params`)")
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise ParamError(f"{name}: expected a number in {p.range_text} {p.unit}, got {type(value).__name__}")
+    try:
+        v = float(value)
+    except ValueError:
+        raise ParamError(f"{name}: '{value}' is not a number; allowed {p.range_text} {p.unit}") from None
+    if not math.isfinite(v) or not (p.lo <= v <= p.hi):
+        raise ParamError(f"{name}={value} is outside the allowed range {p.range_text} {p.unit}")
+    return v
+
+
+def parse_assignment(text: str) -> tuple[str, float]:
+    """'NAME=VALUE' → (name, value), validated."""
+    name, sep, value = text.partition("=")
+    name = name.strip()
+    if not sep or not name or not value.strip():
+        raise ParamError(f"malformed --set '{text}': expected NAME=VALUE, e.g. target_deg=60")
+    return name, check_value(name, value.strip())
+
+
+def resolve(*layers: Mapping[str, object]) -> dict[str, float]:
+    """Defaults overlaid by each mapping in turn (e.g. preset, then --set), all validated."""
+    values = defaults()
+    for layer in layers:
+        for name, value in layer.items():
+            values[name] = check_value(name, value)
+    return values
+
+
+def in_groups(groups: Iterable[str]) -> list[Param]:
+    wanted = set(groups)
+    return [p for p in PARAMS if p.group in wanted]
+
+
+def table() -> str:
+    """All parameters as an aligned text table for ``armlab params``."""
+    rows = [("name", "unit", "default", "range", "description")]
+    rows += [(p.name, p.unit, f"{p.default:g}", p.range_text, p.description) for p in PARAMS]
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    return "\n".join(
+        "  ".join(c.ljust(w) for c, w in zip(r[:4], widths)) + "  " + r[4] for r in rows
+    )

@@ -1,0 +1,222 @@
+"""One arm: the MuJoCo skeleton driven by two Thelen muscles, stepped at the model's timestep.
+
+Step order (explicit Euler for the muscle states, MuJoCo's own integrator for the skeleton):
+the tendon forces computed at the current state drive ``mj_step2``; then activation and fiber
+length advance with the derivatives of that same state; ``mj_step1`` brings the kinematics to
+the new state, where the muscles are evaluated once and cached — for the snapshot and for the
+next step's forces alike.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import mujoco
+
+from . import params as P
+from .muscle import MIN_ACTIVATION
+from .plant import MUSCLES, apply_plant_params, load_model, muscle_models
+
+# An angle this far past the joint's range means the soft limit gave way, not contact.
+RANGE_MARGIN_RAD = math.radians(2.0)
+
+
+def _pair(unit: str):
+    return field(metadata={"unit": unit, "pair": True})
+
+
+def _one(unit: str):
+    return field(metadata={"unit": unit, "pair": False})
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """The arm at one instant. Pairs are (flexor, extensor); SI units unless the name says."""
+
+    time: float = _one("s")
+    angle: float = _one("rad")
+    velocity: float = _one("rad/s")
+    excitation: tuple[float, float] = _pair("-")
+    activation: tuple[float, float] = _pair("-")
+    fiber_length: tuple[float, float] = _pair("m")
+    fiber_length_norm: tuple[float, float] = _pair("L0")
+    fiber_velocity: tuple[float, float] = _pair("m/s")
+    fiber_velocity_norm: tuple[float, float] = _pair("Vmax*L0")
+    pennation: tuple[float, float] = _pair("rad")
+    tendon_length: tuple[float, float] = _pair("m")
+    musculotendon_length: tuple[float, float] = _pair("m")
+    tendon_force: tuple[float, float] = _pair("N")
+    moment_arm: tuple[float, float] = _pair("m")
+
+    @property
+    def angle_deg(self) -> float:
+        return math.degrees(self.angle)
+
+    @classmethod
+    def columns(cls) -> list[str]:
+        """Flat column names, e.g. ``time``, ``activation.flexor`` — the CSV header."""
+        out = []
+        for f in fields(cls):
+            out += [f"{f.name}.{m}" for m in MUSCLES] if f.metadata["pair"] else [f.name]
+        return out
+
+    @classmethod
+    def units(cls) -> list[str]:
+        out = []
+        for f in fields(cls):
+            out += [f.metadata["unit"]] * (2 if f.metadata["pair"] else 1)
+        return out
+
+    def row(self) -> list[float]:
+        out: list[float] = []
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out += list(v) if f.metadata["pair"] else [v]
+        return out
+
+
+class ArmSim:
+    """The elbow plant with its two muscles. Owns one ``MjModel``/``MjData``; not thread-safe."""
+
+    def __init__(self, values: dict[str, float] | None = None, model_path: str | Path | None = None):
+        self.model, self.index = load_model(model_path)
+        self.data = mujoco.MjData(self.model)
+        self.dt = float(self.model.opt.timestep)
+        self.diverged = False
+        self.message = ""
+        self.configure(values or P.defaults())
+        self.reset()
+
+    # --- configuration -----------------------------------------------------------------------
+    def configure(self, values: dict[str, float]) -> None:
+        """Apply plant and muscle parameters; the state is kept (call reset for a new trial)."""
+        self.values = dict(values)
+        apply_plant_params(self.model, self.index, self.values)
+        self.muscles = muscle_models(self.values)
+        self._tendon_ids = self.index.tendons
+        self._act_ids = self.index.actuators
+        if hasattr(self, "lm"):  # mid-run change: keep the state, recompute what depends on it
+            mujoco.mj_forward(self.model, self.data)
+            self.lm = [max(l, m.min_fiber_length) for l, m in zip(self.lm, self.muscles)]
+            self._evaluate()
+
+    # --- trial ---------------------------------------------------------------------------------
+    def reset(self, initial_deg: float | None = None, activation: tuple[float, float] | None = None) -> None:
+        """Put the arm at rest at ``initial_deg`` with each fiber in static equilibrium."""
+        if initial_deg is None:
+            initial_deg = self.values.get("initial_deg", 0.0)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self.index.qpos] = math.radians(initial_deg)
+        mujoco.mj_forward(self.model, self.data)
+        a = activation or (MIN_ACTIVATION, MIN_ACTIVATION)
+        self.act = [max(MIN_ACTIVATION, min(1.0, x)) for x in a]
+        lmt = self._lmt()
+        self.lm = [m.static_fiber_length(ai, l) for m, ai, l in zip(self.muscles, self.act, lmt)]
+        self.u = list(self.act)
+        self.diverged = False
+        self.message = ""
+        self._evaluate()
+
+    def _lmt(self) -> tuple[float, float]:
+        tl = self.data.ten_length
+        return tl[self._tendon_ids[0]], tl[self._tendon_ids[1]]
+
+    def _evaluate(self) -> None:
+        lf, le = self._lmt()
+        mf, me = self.muscles
+        self._eval_f = mf.evaluate(self.act[0], self.lm[0], lf)
+        self._eval_e = me.evaluate(self.act[1], self.lm[1], le)
+
+    def step(self, u_flexor: float, u_extensor: float) -> bool:
+        """Advance one timestep with these excitations (clipped to [0, 1]). False once diverged."""
+        if self.diverged:
+            return False
+        u_f = 0.0 if u_flexor < 0.0 else 1.0 if u_flexor > 1.0 else u_flexor
+        u_e = 0.0 if u_extensor < 0.0 else 1.0 if u_extensor > 1.0 else u_extensor
+        if u_f != u_f or u_e != u_e:  # NaN from a controller
+            return self._diverge("a controller returned a non-finite excitation")
+        model, data, dt = self.model, self.data, self.dt
+        ef, ee = self._eval_f, self._eval_e
+        ctrl = data.ctrl
+        ctrl[self._act_ids[0]] = ef[0]
+        ctrl[self._act_ids[1]] = ee[0]
+        mujoco.mj_step2(model, data)
+        mf, me = self.muscles
+        act, lm = self.act, self.lm
+        af = act[0] + dt * mf.activation_rate(u_f, act[0])
+        ae = act[1] + dt * me.activation_rate(u_e, act[1])
+        act[0] = MIN_ACTIVATION if af < MIN_ACTIVATION else 1.0 if af > 1.0 else af
+        act[1] = MIN_ACTIVATION if ae < MIN_ACTIVATION else 1.0 if ae > 1.0 else ae
+        lf = lm[0] + dt * ef[1]
+        le = lm[1] + dt * ee[1]
+        lm[0] = lf if lf > mf.min_fiber_length else mf.min_fiber_length
+        lm[1] = le if le > me.min_fiber_length else me.min_fiber_length
+        self.u[0] = u_f
+        self.u[1] = u_e
+        mujoco.mj_step1(model, data)
+        try:
+            self._evaluate()
+        except (OverflowError, ValueError, ZeroDivisionError) as exc:
+            return self._diverge(f"muscle model failed: {exc}")
+        q = data.qpos[self.index.qpos]
+        lo, hi = self.index.range_rad
+        if not (math.isfinite(q) and math.isfinite(data.qvel[self.index.dof])):
+            return self._diverge(f"non-finite joint state at t={data.time:.3f} s")
+        if q < lo - RANGE_MARGIN_RAD or q > hi + RANGE_MARGIN_RAD:
+            return self._diverge(
+                f"elbow at {math.degrees(q):.1f} deg left its range "
+                f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] at t={data.time:.3f} s"
+            )
+        if not (math.isfinite(lf) and math.isfinite(le) and math.isfinite(ef[0]) and math.isfinite(ee[0])):
+            return self._diverge(f"non-finite muscle state at t={data.time:.3f} s")
+        return True
+
+    def _diverge(self, message: str) -> bool:
+        self.diverged = True
+        self.message = message
+        return False
+
+    # --- reading -------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def angle(self) -> float:
+        return float(self.data.qpos[self.index.qpos])
+
+    def moment_arms(self) -> tuple[float, float]:
+        """−∂ℓ/∂q of each tendon at the current pose (m); positive flexes."""
+        m, d = self.model, self.data
+        out = []
+        for t in self._tendon_ids:
+            adr, nnz = m.ten_J_rowadr[t], m.ten_J_rownnz[t]
+            arm = 0.0
+            for k in range(adr, adr + nnz):
+                if m.ten_J_colind[k] == self.index.dof:
+                    arm = -float(d.ten_J[k])
+            out.append(arm)
+        return out[0], out[1]
+
+    def snapshot(self) -> Snapshot:
+        mf, me = self.muscles
+        ef, ee = self._eval_f, self._eval_e
+        lmt = self._lmt()
+        return Snapshot(
+            time=self.time,
+            angle=self.angle,
+            velocity=float(self.data.qvel[self.index.dof]),
+            excitation=(self.u[0], self.u[1]),
+            activation=(self.act[0], self.act[1]),
+            fiber_length=(self.lm[0], self.lm[1]),
+            fiber_length_norm=(self.lm[0] / mf.l0, self.lm[1] / me.l0),
+            fiber_velocity=(ef[1], ee[1]),
+            fiber_velocity_norm=(ef[1] / mf.vmax_ms, ee[1] / me.vmax_ms),
+            pennation=(ef[2], ee[2]),
+            tendon_length=(ef[3], ee[3]),
+            musculotendon_length=(float(lmt[0]), float(lmt[1])),
+            tendon_force=(ef[0], ee[0]),
+            moment_arm=self.moment_arms(),
+        )

@@ -1,0 +1,100 @@
+"""A headless trial: one controller driving one arm for a fixed duration, recorded."""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from .controllers import make_controller
+from .sim import ArmSim, Snapshot
+
+
+@dataclass
+class Trial:
+    """The record of one run. ``data`` has one row per recorded step, columns as named."""
+
+    controller: str
+    values: dict[str, float]
+    columns: list[str]
+    data: np.ndarray
+    diverged: bool
+    message: str
+    record_every: int
+    signals: list[str] = field(default_factory=list)
+
+    def column(self, name: str) -> np.ndarray:
+        return self.data[:, self.columns.index(name)]
+
+    @property
+    def time(self) -> np.ndarray:
+        return self.column("time")
+
+    @property
+    def angle_deg(self) -> np.ndarray:
+        return np.degrees(self.column("angle"))
+
+    @property
+    def final_angle_deg(self) -> float:
+        return float(self.angle_deg[-1]) if len(self.data) else math.nan
+
+    def write_csv(self, out: TextIO | str | Path) -> None:
+        if isinstance(out, (str, Path)):
+            with open(out, "w", newline="") as fh:
+                return self.write_csv(fh)
+        w = csv.writer(out)
+        w.writerow(self.columns)
+        w.writerows(self.data.tolist())
+
+
+def run_trial(
+    values: dict[str, float],
+    controller: str,
+    duration_s: float,
+    model_path: str | Path | None = None,
+    record_every: int = 1,
+    sim: ArmSim | None = None,
+) -> Trial:
+    """Reset the arm at ``initial_deg`` and run ``controller`` for ``duration_s`` seconds."""
+    sim = sim or ArmSim(values, model_path)
+    sim.configure(values)
+    ctrl = make_controller(controller)
+    ctrl.reset(values, model_path)
+    sim.reset(values["initial_deg"], ctrl.initial_activation())
+    steps = int(round(duration_s / sim.dt))
+    snap = sim.snapshot()
+    signal_names = sorted(ctrl.signals())
+    rows = []
+
+    def record(s: Snapshot) -> None:
+        sig = ctrl.signals()
+        rows.append(s.row() + [sig.get(k, math.nan) for k in signal_names])
+
+    record(snap)
+    for i in range(1, steps + 1):
+        u = ctrl.compute(snap)
+        if not sim.step(u[0], u[1]):
+            break
+        snap = sim.snapshot()
+        if i % record_every == 0:
+            record(snap)
+    else:
+        if steps % record_every:
+            record(snap)
+    if sim.diverged:  # keep the state that failed, so the record shows how
+        record(sim.snapshot())
+    columns = Snapshot.columns() + [f"ctrl.{k}" for k in signal_names]
+    return Trial(
+        controller=controller,
+        values=dict(values),
+        columns=columns,
+        data=np.asarray(rows, dtype=float),
+        diverged=sim.diverged,
+        message=sim.message,
+        record_every=record_every,
+        signals=signal_names,
+    )
