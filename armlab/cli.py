@@ -111,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--steps", type=int, default=20000, help="steps per timed block")
     bench.add_argument("--rounds", type=int, default=7, help="interleaved rounds")
     bench.add_argument("--json", action="store_true")
+    bench.add_argument("--lab", action="store_true", help="also measure the browser lab (one client)")
     bench.set_defaults(func=cmd_bench)
 
     for register in _extensions():

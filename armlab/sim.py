@@ -10,7 +10,7 @@ next step's forces alike.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from typing import NamedTuple
 from pathlib import Path
 
 import mujoco
@@ -23,32 +23,27 @@ from .plant import MUSCLES, apply_plant_params, load_model, muscle_models
 RANGE_MARGIN_RAD = math.radians(2.0)
 
 
-def _pair(unit: str):
-    return field(metadata={"unit": unit, "pair": True})
+class Snapshot(NamedTuple):
+    """The arm at one instant. Pairs are (flexor, extensor); SI units unless the name says.
 
+    A NamedTuple rather than a frozen dataclass: one is built every 1 ms step and this is
+    several times cheaper to construct.
+    """
 
-def _one(unit: str):
-    return field(metadata={"unit": unit, "pair": False})
-
-
-@dataclass(frozen=True)
-class Snapshot:
-    """The arm at one instant. Pairs are (flexor, extensor); SI units unless the name says."""
-
-    time: float = _one("s")
-    angle: float = _one("rad")
-    velocity: float = _one("rad/s")
-    excitation: tuple[float, float] = _pair("-")
-    activation: tuple[float, float] = _pair("-")
-    fiber_length: tuple[float, float] = _pair("m")
-    fiber_length_norm: tuple[float, float] = _pair("L0")
-    fiber_velocity: tuple[float, float] = _pair("m/s")
-    fiber_velocity_norm: tuple[float, float] = _pair("Vmax*L0")
-    pennation: tuple[float, float] = _pair("rad")
-    tendon_length: tuple[float, float] = _pair("m")
-    musculotendon_length: tuple[float, float] = _pair("m")
-    tendon_force: tuple[float, float] = _pair("N")
-    moment_arm: tuple[float, float] = _pair("m")
+    time: float
+    angle: float
+    velocity: float
+    excitation: tuple[float, float]
+    activation: tuple[float, float]
+    fiber_length: tuple[float, float]
+    fiber_length_norm: tuple[float, float]
+    fiber_velocity: tuple[float, float]
+    fiber_velocity_norm: tuple[float, float]
+    pennation: tuple[float, float]
+    tendon_length: tuple[float, float]
+    musculotendon_length: tuple[float, float]
+    tendon_force: tuple[float, float]
+    moment_arm: tuple[float, float]
 
     @property
     def angle_deg(self) -> float:
@@ -58,23 +53,31 @@ class Snapshot:
     def columns(cls) -> list[str]:
         """Flat column names, e.g. ``time``, ``activation.flexor`` — the CSV header."""
         out = []
-        for f in fields(cls):
-            out += [f"{f.name}.{m}" for m in MUSCLES] if f.metadata["pair"] else [f.name]
+        for name in cls._fields:
+            out += [f"{name}.{m}" for m in MUSCLES] if name in _PAIRS else [name]
         return out
 
     @classmethod
     def units(cls) -> list[str]:
-        out = []
-        for f in fields(cls):
-            out += [f.metadata["unit"]] * (2 if f.metadata["pair"] else 1)
-        return out
+        return [SNAPSHOT_UNITS[c.split(".")[0]] for c in cls.columns()]
 
     def row(self) -> list[float]:
         out: list[float] = []
-        for f in fields(self):
-            v = getattr(self, f.name)
-            out += list(v) if f.metadata["pair"] else [v]
+        for v in self:
+            if type(v) is tuple:
+                out += v
+            else:
+                out.append(v)
         return out
+
+
+SNAPSHOT_UNITS = {
+    "time": "s", "angle": "rad", "velocity": "rad/s", "excitation": "-", "activation": "-",
+    "fiber_length": "m", "fiber_length_norm": "L0", "fiber_velocity": "m/s",
+    "fiber_velocity_norm": "Vmax*L0", "pennation": "rad", "tendon_length": "m",
+    "musculotendon_length": "m", "tendon_force": "N", "moment_arm": "m",
+}
+_PAIRS = frozenset(Snapshot._fields[3:])
 
 
 class ArmSim:
@@ -97,6 +100,7 @@ class ArmSim:
         self.muscles = muscle_models(self.values)
         self._tendon_ids = self.index.tendons
         self._act_ids = self.index.actuators
+        self._ten_j_index = tuple(self._jacobian_entry(t) for t in self._tendon_ids)
         if hasattr(self, "lm"):  # mid-run change: keep the state, recompute what depends on it
             mujoco.mj_forward(self.model, self.data)
             self.lm = [max(l, m.min_fiber_length) for l, m in zip(self.lm, self.muscles)]
@@ -120,8 +124,9 @@ class ArmSim:
         self._evaluate()
 
     def _lmt(self) -> tuple[float, float]:
+        # float(): numpy scalars would slow every later scalar operation on them
         tl = self.data.ten_length
-        return tl[self._tendon_ids[0]], tl[self._tendon_ids[1]]
+        return float(tl[self._tendon_ids[0]]), float(tl[self._tendon_ids[1]])
 
     def _evaluate(self) -> None:
         lf, le = self._lmt()
@@ -139,6 +144,7 @@ class ArmSim:
             return self._diverge("a controller returned a non-finite excitation")
         model, data, dt = self.model, self.data, self.dt
         ef, ee = self._eval_f, self._eval_e
+        t_before = data.time
         ctrl = data.ctrl
         ctrl[self._act_ids[0]] = ef[0]
         ctrl[self._act_ids[1]] = ee[0]
@@ -156,6 +162,8 @@ class ArmSim:
         self.u[0] = u_f
         self.u[1] = u_e
         mujoco.mj_step1(model, data)
+        if data.time <= t_before:  # MuJoCo resets the data, silently but for a warning, on a bad state
+            return self._diverge(f"MuJoCo found a non-finite or huge state at t={t_before:.3f} s and reset it")
         try:
             self._evaluate()
         except (OverflowError, ValueError, ZeroDivisionError) as exc:
@@ -187,18 +195,20 @@ class ArmSim:
     def angle(self) -> float:
         return float(self.data.qpos[self.index.qpos])
 
+    def _jacobian_entry(self, tendon: int) -> int:
+        """Where ∂ℓ/∂q of this tendon for the hinge sits in the sparse ``data.ten_J`` (−1: none)."""
+        m = self.model
+        adr, nnz = m.ten_J_rowadr[tendon], m.ten_J_rownnz[tendon]
+        for k in range(adr, adr + nnz):
+            if m.ten_J_colind[k] == self.index.dof:
+                return int(k)
+        return -1
+
     def moment_arms(self) -> tuple[float, float]:
         """−∂ℓ/∂q of each tendon at the current pose (m); positive flexes."""
-        m, d = self.model, self.data
-        out = []
-        for t in self._tendon_ids:
-            adr, nnz = m.ten_J_rowadr[t], m.ten_J_rownnz[t]
-            arm = 0.0
-            for k in range(adr, adr + nnz):
-                if m.ten_J_colind[k] == self.index.dof:
-                    arm = -float(d.ten_J[k])
-            out.append(arm)
-        return out[0], out[1]
+        j = self.data.ten_J
+        kf, ke = self._ten_j_index
+        return (-float(j[kf]) if kf >= 0 else 0.0), (-float(j[ke]) if ke >= 0 else 0.0)
 
     def snapshot(self) -> Snapshot:
         mf, me = self.muscles
@@ -216,7 +226,7 @@ class ArmSim:
             fiber_velocity_norm=(ef[1] / mf.vmax_ms, ee[1] / me.vmax_ms),
             pennation=(ef[2], ee[2]),
             tendon_length=(ef[3], ee[3]),
-            musculotendon_length=(float(lmt[0]), float(lmt[1])),
+            musculotendon_length=lmt,
             tendon_force=(ef[0], ee[0]),
             moment_arm=self.moment_arms(),
         )

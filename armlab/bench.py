@@ -1,0 +1,164 @@
+"""``armlab bench``: armlab's step against MuJoCo's native muscle on the same geometry.
+
+Both are timed in one process, in interleaved blocks, from the same held pose, so machine noise
+hits both alike; the figure is the median over blocks of microseconds per simulated step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import statistics
+import time
+
+import mujoco
+
+from . import params as P
+from .controllers import CONTROLLERS, make_controller
+from .plant import default_model_path
+from .sim import ArmSim
+
+HOLD_DEG = 75.0  # pose both arms hold while timed: away from the joint limits
+
+
+def native_muscle_model(values: dict[str, float]) -> mujoco.MjModel:
+    """The elbow with MuJoCo's own ``<muscle>`` actuators in place of armlab's motors."""
+    xml = default_model_path().read_text()
+    muscles = "".join(
+        f'<muscle name="{m}" tendon="{m}" force="{values[f"{m}.max_isometric_force"]}"'
+        f' timeconst="{values["tau_act_s"]} {values["tau_deact_s"]}"/>'
+        for m in ("flexor", "extensor")
+    )
+    xml = re.sub(r"<actuator>.*</actuator>", f"<actuator>{muscles}</actuator>", xml, flags=re.S)
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def _native_hold_ctrl(model: mujoco.MjModel, u_ext: float) -> float:
+    """Flexor ctrl that holds the native arm near HOLD_DEG (bisection on a 1 s run)."""
+    data = mujoco.MjData(model)
+
+    def end_angle(u: float) -> float:
+        mujoco.mj_resetData(model, data)
+        data.qpos[0] = math.radians(HOLD_DEG)
+        data.ctrl[:] = (u, u_ext)
+        data.act[:] = (u, u_ext)
+        for _ in range(1000):
+            mujoco.mj_step(model, data)
+        return math.degrees(data.qpos[0])
+
+    lo, hi = 0.0, 1.0
+    for _ in range(20):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if end_angle(mid) < HOLD_DEG else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def _time_block(fn, steps: int) -> float:
+    t0 = time.perf_counter()
+    fn(steps)
+    return (time.perf_counter() - t0) / steps * 1e6
+
+
+def measure(steps: int = 20000, rounds: int = 7, controllers: bool = True) -> dict:
+    """Median µs per step of: native muscle, armlab step, and armlab + each controller."""
+    values = P.resolve({"target_deg": HOLD_DEG, "initial_deg": HOLD_DEG})
+    native = native_muscle_model(values)
+    ndata = mujoco.MjData(native)
+    u_ext = values["antagonist_activation"]
+    u_nat = _native_hold_ctrl(native, u_ext)
+
+    def run_native(n: int) -> None:
+        mujoco.mj_resetData(native, ndata)
+        ndata.qpos[0] = math.radians(HOLD_DEG)
+        ndata.ctrl[:] = (u_nat, u_ext)
+        ndata.act[:] = (u_nat, u_ext)
+        step = mujoco.mj_step
+        for _ in range(n):
+            step(native, ndata)
+
+    sim = ArmSim(values)
+    hold = _armlab_hold_excitation(sim, u_ext)
+
+    def run_armlab(n: int) -> None:
+        sim.reset(HOLD_DEG, hold)
+        step = sim.step
+        uf, ue = hold
+        for _ in range(n):
+            step(uf, ue)
+
+    loops = {"native_us": run_native, "armlab_us": run_armlab}
+    if controllers:
+        for name in CONTROLLERS:
+            loops[f"loop_us.{name}"] = _full_loop(sim, name, values)
+    samples: dict[str, list[float]] = {k: [] for k in loops}
+    for k, fn in loops.items():  # warm-up: caches, solver set-up
+        fn(min(steps, 2000))
+    for _ in range(rounds):
+        for k, fn in loops.items():
+            samples[k].append(_time_block(fn, steps))
+    out = {k: statistics.median(v) for k, v in samples.items()}
+    result = {
+        "native_us": round(out["native_us"], 3),
+        "armlab_us": round(out["armlab_us"], 3),
+        "ratio": round(out["armlab_us"] / out["native_us"], 3),
+        "steps_per_block": steps,
+        "rounds": rounds,
+    }
+    loop = {k.split(".", 1)[1]: round(v, 3) for k, v in out.items() if k.startswith("loop_us.")}
+    if loop:
+        heaviest = max(loop, key=loop.get)
+        result["loop_us"] = loop
+        result["heaviest_controller"] = heaviest
+        result["heaviest_loop_us"] = loop[heaviest]
+        result["heaviest_ratio"] = round(loop[heaviest] / out["native_us"], 3)
+    return result
+
+
+def _armlab_hold_excitation(sim: ArmSim, u_ext: float) -> tuple[float, float]:
+    """Flexor excitation whose static torque holds HOLD_DEG: bisection on a 1 s run."""
+    lo, hi = 0.0, 1.0
+    for _ in range(16):
+        mid = 0.5 * (lo + hi)
+        sim.reset(HOLD_DEG, (mid, u_ext))
+        for _ in range(1000):
+            sim.step(mid, u_ext)
+        lo, hi = (mid, hi) if sim.snapshot().angle_deg < HOLD_DEG else (lo, mid)
+    return 0.5 * (lo + hi), u_ext
+
+
+def _full_loop(sim: ArmSim, name: str, values: dict[str, float]):
+    """Snapshot → controller → step, as a headless trial runs it."""
+    ctrl = make_controller(name)
+    ctrl.reset(values)
+
+    def run(n: int) -> None:
+        ctrl.reset(values)
+        sim.reset(HOLD_DEG, ctrl.initial_activation())
+        snapshot, step, compute = sim.snapshot, sim.step, ctrl.compute
+        for _ in range(n):
+            u = compute(snapshot())
+            step(u[0], u[1])
+
+    return run
+
+
+def run_bench(args) -> int:
+    result = measure(steps=args.steps, rounds=args.rounds)
+    if getattr(args, "lab", False):
+        from .lab.bench import lab_bench
+
+        result["lab"] = lab_bench()
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"native MuJoCo <muscle> step : {result['native_us']:8.2f} us/step")
+    print(f"armlab step (2 Thelen + mj) : {result['armlab_us']:8.2f} us/step")
+    print(f"ratio armlab/native         : {result['ratio']:8.2f}  (target <= 3)")
+    for name, us in result.get("loop_us", {}).items():
+        print(f"full loop, {name:<17} : {us:8.2f} us/step  ({us / result['native_us']:.2f}x native)")
+    if "lab" in result:
+        for k, v in result["lab"].items():
+            print(f"lab {k:<24}: {v}")
+    print(f"(median of {result['rounds']} interleaved blocks of {result['steps_per_block']} steps)")
+    return 0

@@ -1,0 +1,118 @@
+"""The stepped arm: static balance at rest, snapshot contents, divergence as an outcome."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from armlab import params as P
+from armlab.sim import ArmSim, Snapshot
+from armlab.trial import run_trial
+
+
+def _static_net_torque(values, angle_deg, activations):
+    """Muscle torque minus gravity torque with each fiber at rest at this pose (N·m)."""
+    s = ArmSim(values)
+    s.reset(angle_deg, activations)
+    forces = [m.static_tendon_force(a, l) for m, a, l in zip(s.muscles, activations, s._lmt())]
+    arms = s.moment_arms()
+    return forces[0] * arms[0] + forces[1] * arms[1] - s.data.qfrc_bias[s.index.dof]
+
+
+@pytest.mark.parametrize("u", [(0.2, 0.1), (0.3, 0.05), (0.15, 0.15), (0.25, 0.2), (0.4, 0.3)])
+def test_fixed_excitations_come_to_rest_where_static_torques_balance(u):
+    values = P.resolve({"constant.flexor": u[0], "constant.extensor": u[1], "initial_deg": 30})
+    trial = run_trial(values, "constant", 8.0, record_every=10)
+    assert not trial.diverged
+    q = trial.final_angle_deg
+    assert 1.0 < q < 129.0, "came to rest on a joint limit: pick excitations that balance inside"
+    assert abs(trial.column("velocity")[-1]) < 0.01
+    residual = _static_net_torque(values, q, u)
+    # dry friction holds any pose whose net static torque is inside ±friction_loss
+    assert abs(residual) <= values["friction_loss"] + 0.005
+
+
+def test_without_friction_the_rest_pose_balances_exactly():
+    u = (0.25, 0.1)
+    values = P.resolve({"constant.flexor": u[0], "constant.extensor": u[1], "friction_loss": 0.0,
+                        "initial_deg": 60})
+    trial = run_trial(values, "constant", 15.0, record_every=10)
+    assert abs(_static_net_torque(values, trial.final_angle_deg, u)) < 0.01
+
+
+def test_snapshot_has_everything_a_plot_needs():
+    s = ArmSim()
+    s.reset(75, (0.25, 0.1))
+    for _ in range(50):
+        s.step(0.25, 0.1)
+    snap = s.snapshot()
+    assert snap.time == pytest.approx(0.05)
+    assert snap.excitation == (0.25, 0.1)
+    assert snap.fiber_length_norm[0] == pytest.approx(snap.fiber_length[0] / 0.0858)
+    assert snap.fiber_velocity_norm[1] == pytest.approx(snap.fiber_velocity[1] / (10 * 0.134))
+    assert snap.moment_arm == pytest.approx((0.02, -0.02), abs=1e-9)
+    assert all(f > 0 for f in snap.tendon_force)
+    # tendon + projected fiber = musculotendon length
+    for i in range(2):
+        proj = snap.fiber_length[i] * math.cos(snap.pennation[i])
+        assert snap.tendon_length[i] + proj == pytest.approx(snap.musculotendon_length[i], abs=1e-12)
+    assert len(snap.row()) == len(Snapshot.columns()) == len(Snapshot.units())
+    assert "activation.flexor" in Snapshot.columns() and "tendon_force.extensor" in Snapshot.columns()
+
+
+def test_tendon_force_drives_the_joint():
+    """The torque MuJoCo applies equals tendon force × moment arm."""
+    s = ArmSim()
+    s.reset(75, (0.3, 0.1))
+    s.step(0.3, 0.1)
+    snap = s.snapshot()
+    s.step(0.3, 0.1)
+    torque = s.data.qfrc_actuator[s.index.dof]
+    expected = snap.tendon_force[0] * 0.02 - snap.tendon_force[1] * 0.02
+    assert torque == pytest.approx(expected, rel=1e-9)
+
+
+def test_non_finite_state_ends_the_run_as_diverged():
+    s = ArmSim()
+    s.reset(75, (0.25, 0.1))
+    for _ in range(20):
+        assert s.step(0.25, 0.1)
+    s.data.qvel[s.index.dof] = np.nan
+    assert s.step(0.25, 0.1) is False
+    assert s.diverged and "non-finite" in s.message
+    t = s.time
+    assert s.step(0.25, 0.1) is False and s.time == t  # stays stopped until reset
+    s.reset(75)
+    assert not s.diverged and s.step(0.25, 0.1)
+
+
+def test_angle_outside_the_joint_range_is_diverged():
+    s = ArmSim()
+    s.reset(75)
+    s.data.qpos[s.index.qpos] = math.radians(150)
+    mujoco.mj_forward(s.model, s.data)
+    s._evaluate()
+    assert s.step(0.25, 0.1) is False
+    assert "left its range" in s.message and "[0, 130]" in s.message
+
+
+def test_nan_excitation_is_diverged_not_clipped():
+    s = ArmSim()
+    assert s.step(float("nan"), 0.1) is False
+    assert "non-finite excitation" in s.message
+
+
+def test_excitations_are_clipped_to_unit_range():
+    s = ArmSim()
+    s.step(3.0, -1.0)
+    assert s.snapshot().excitation == (1.0, 0.0)
+
+
+def test_reset_starts_from_rest_in_equilibrium():
+    s = ArmSim()
+    s.reset(75, (0.3, 0.1))
+    snap = s.snapshot()
+    assert snap.angle_deg == pytest.approx(75)
+    assert snap.velocity == 0.0
+    assert max(abs(v) for v in snap.fiber_velocity) < 1e-9
