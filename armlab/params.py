@@ -51,6 +51,47 @@ def _muscle(prefix: str, f0: float, l0: float, ls: float, penn_deg: float, who: 
     ]
 
 
+def _band(band: str, kp: float, ki: float, kd: float, when: str) -> list[Param]:
+    g, b = "gsc", f"gsc.{band}"
+    return [
+        Param(f"{b}.kp", "-", 0.0, 50.0, kp, f"proportional gain, {when} (Table 1)", g, 0.01),
+        Param(f"{b}.ki", "1/s", 0.0, 50.0, ki, f"integral gain, {when} (Table 1)", g, 0.01),
+        Param(f"{b}.kd", "s", 0.0, 1.0, kd, f"derivative gain, {when} (Table 1)", g, 0.0001),
+    ]
+
+
+def _controller_params() -> list[Param]:
+    """The EPC family (DESIGN §3). Defaults are the paper's (Table 1) where it gives them."""
+    return [
+        # the EPC predictor's own plant model, made wrong on purpose
+        Param("model_error.payload_kg", "kg", 0.0, 5.0, 0.0,
+              "payload the plant carries on top of payload_kg that the EPC predictor does not know", "model_error", 0.01),
+        Param("model_error.strength_pct", "%", -50.0, 100.0, 0.0,
+              "EPC predictor's F0 of both muscles is this much above the plant's (>0: predictor thinks the arm is stronger)",
+              "model_error", 0.1),
+        # gain-scheduled PID (GSC), bands chosen by |e|
+        Param("gsc.threshold_large_deg", "deg", 0.0, 90.0, 5.0, "|e| above this uses the large-error band", "gsc", 0.1),
+        Param("gsc.threshold_small_deg", "deg", 0.0, 90.0, 1.0, "|e| at or below this uses the small-error band", "gsc", 0.01),
+        *_band("large", 2.1, 1.1, 0.0085, "|e| > threshold_large_deg"),
+        *_band("medium", 3.9, 0.8, 0.0085, "threshold_small_deg < |e| <= threshold_large_deg"),
+        *_band("small", 4.2, 0.2, 0.0085, "|e| <= threshold_small_deg"),
+        Param("gsc.global_gain", "1/urad", 0.0, 1e-5, 1.2e-7,
+              "G multiplying the PID sum, per micro-radian of error (Table 1's 1.2e-7 = 0.12 activation per rad at Kp=1;"
+              " read per degree it would do nothing)", "gsc", 1e-9),
+        Param("gsc.gate_deg", "deg", 0.0, 130.0, 5.0,
+              "PID (integrator included) acts only while |e| <= gate; 130 = never gated (paper Fig. 8)", "gsc", 0.1),
+        # FEPC: EPC with fiber-length and fiber-velocity feedback
+        Param("fepc.k_l", "1/L0", 0.0, 10.0, 1.0, "activation per optimal-fiber-length of stretch beyond equilibrium", "fepc", 0.01),
+        Param("fepc.k_v", "1/(Vmax*L0)", 0.0, 10.0, 1.0, "activation per normalized lengthening velocity", "fepc", 0.01),
+        # segmented schemes (paper Fig. 12)
+        Param("scheme.e_fix_deg", "deg", 0.0, 45.0, 2.0,
+              "scheme 1 freezes FEPC's length at equilibrium and hands over to GSC once |e| < this"
+              " (not in the paper; at 5 deg the switch comes mid-rise and settling takes ~25 s)", "scheme", 0.1),
+        Param("scheme.still_deg_s", "deg/s", 0.0, 50.0, 0.5, "scheme 2: the joint counts as still below this speed", "scheme", 0.01),
+        Param("scheme.still_time_s", "s", 0.0, 5.0, 0.2, "scheme 2 adds GSC once the joint was still this long", "scheme", 0.01),
+    ]
+
+
 PARAMS: tuple[Param, ...] = (
     # trial
     Param("target_deg", "deg", 0.0, 130.0, 75.0, "target elbow angle q* (0 = forearm hanging)", "target", 0.1),
@@ -68,6 +109,7 @@ PARAMS: tuple[Param, ...] = (
     # controller `constant`
     Param("constant.flexor", "-", 0.0, 1.0, 0.2, "fixed flexor excitation", "constant", 0.001),
     Param("constant.extensor", "-", 0.0, 1.0, 0.1, "fixed extensor excitation", "constant", 0.001),
+    *_controller_params(),
 )
 
 BY_NAME: dict[str, Param] = {p.name: p for p in PARAMS}

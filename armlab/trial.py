@@ -11,6 +11,7 @@ from typing import TextIO
 import numpy as np
 
 from .controllers import make_controller
+from .controllers.epc import plant_values
 from .sim import ArmSim, Snapshot
 
 
@@ -59,9 +60,14 @@ def run_trial(
     record_every: int = 1,
     sim: ArmSim | None = None,
 ) -> Trial:
-    """Reset the arm at ``initial_deg`` and run ``controller`` for ``duration_s`` seconds."""
-    sim = sim or ArmSim(values, model_path)
-    sim.configure(values)
+    """Reset the arm at ``initial_deg`` and run ``controller`` for ``duration_s`` seconds.
+
+    The controller sees ``values``; the plant runs with :func:`plant_values` of them, i.e. it
+    also carries ``model_error.payload_kg``, the payload EPC's predictor does not know.
+    """
+    plant = plant_values(values)
+    sim = sim or ArmSim(plant, model_path)
+    sim.configure(plant)
     ctrl = make_controller(controller)
     ctrl.reset(values, model_path)
     sim.reset(values["initial_deg"], ctrl.initial_activation())

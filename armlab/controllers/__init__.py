@@ -4,8 +4,23 @@ from __future__ import annotations
 
 from .base import Controller
 from .constant import ConstantController
+from .epc import EpcController
+from .fepc import FepcController, FepcGscController
+from .gsc import EpcGscController
+from .schemes import FepcFreezeGsc, FepcThenGsc
 
-CONTROLLERS: dict[str, type[Controller]] = {c.name: c for c in (ConstantController,)}
+CONTROLLERS: dict[str, type[Controller]] = {
+    c.name: c
+    for c in (
+        ConstantController,
+        EpcController,
+        EpcGscController,
+        FepcController,
+        FepcGscController,
+        FepcFreezeGsc,
+        FepcThenGsc,
+    )
+}
 
 
 def make_controller(name: str) -> Controller:

@@ -1,0 +1,89 @@
+"""The paper's two segmented FEPC→GSC schemes (Fig. 12), which avoid running both at once.
+
+Signal ``segment``: 0 while FEPC alone runs, 1 once the scheme has switched (it never switches
+back). ``switch_time`` is when it switched (NaN before).
+"""
+
+from __future__ import annotations
+
+import math
+
+from .fepc import FepcController
+from .gsc import GainScheduledPid, PidClock, Schedule, clip_activation
+
+
+class _Segmented(FepcController):
+    groups = ("activation", "model_error", "fepc", "gsc", "scheme")
+
+    def reset(self, values, model_path=None):
+        super().reset(values, model_path)
+        self.schedule = Schedule.from_values(values)
+        self.pid = GainScheduledPid(self.schedule, self.feedforward[0])
+        self.clock = PidClock(self.target)
+        self.segment = 0
+        self.switch_time = math.nan
+
+    def switch(self, snap) -> None:
+        self.segment = 1
+        self.switch_time = snap.time
+
+    def signals(self):
+        return {
+            **super().signals(),
+            **self.pid.signals(),
+            "segment": float(self.segment),
+            "switch_time": self.switch_time,
+        }
+
+
+class FepcFreezeGsc(_Segmented):
+    """Scheme 1 (Fig. 12 red): FEPC until |e| < e_fix, then the fiber length is frozen at its
+    equilibrium value — the output returns to a* — and gated GSC corrects what is left."""
+
+    name = "fepc-freeze-gsc"
+    summary = "scheme 1: FEPC, then frozen length + GSC once |e| < scheme.e_fix_deg"
+
+    def reset(self, values, model_path=None):
+        super().reset(values, model_path)
+        self.e_fix = math.radians(values["scheme.e_fix_deg"])
+
+    def compute(self, snap):
+        e, e_dot, dt = self.clock(snap)
+        if self.segment == 0 and abs(e) < self.e_fix:
+            self.switch(snap)
+        if self.segment == 0:
+            return super().compute(snap)
+        self.reflex = (0.0, 0.0)  # measured length replaced by the fixed final one
+        a_star, a_ant = self.feedforward
+        return clip_activation(a_star + self.pid.update(e, e_dot, dt)), a_ant
+
+
+class FepcThenGsc(_Segmented):
+    """Scheme 2 (Fig. 12 black): FEPC until the joint is still (|q̇| < still_deg_s for
+    still_time_s), then gated GSC on top of the live FEPC."""
+
+    name = "fepc-then-gsc"
+    summary = "scheme 2: FEPC, plus GSC once the joint has been still"
+
+    def reset(self, values, model_path=None):
+        super().reset(values, model_path)
+        self.still_speed = math.radians(values["scheme.still_deg_s"])
+        self.still_time = values["scheme.still_time_s"]
+        self.still_since: float | None = None
+        self.moved = False
+
+    def compute(self, snap):
+        e, e_dot, dt = self.clock(snap)
+        if self.segment == 0:
+            if abs(snap.velocity) >= self.still_speed:
+                self.moved, self.still_since = True, None
+            elif self.moved:  # still before the muscles have pulled is not "settled"
+                if self.still_since is None:
+                    self.still_since = snap.time
+                if snap.time - self.still_since >= self.still_time:
+                    self.switch(snap)
+        fb = self.feedback(snap)
+        u_f = self.feedforward[0] + fb[0]
+        if self.segment == 1:
+            u_f += self.pid.update(e, e_dot, dt)
+        return clip_activation(u_f), clip_activation(self.feedforward[1] + fb[1])

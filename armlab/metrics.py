@@ -1,0 +1,105 @@
+"""Step-response metrics, one definition used everywhere (DESIGN §4).
+
+Names follow python-control's ``step_info``. Times are measured from the first sample. A value
+that does not exist (a curve that never settles, a step of zero) is ``None``, never a sentinel.
+Pure numpy functions, cheap enough for the lab's rolling window.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+SETTLING_FRACTION = 0.02  # settling band: 2% of the step
+SETTLING_ABS_DEG = 0.5  # absolute settling band
+RISE_LOW, RISE_HIGH = 0.1, 0.9  # rise time: 10% → 90% of the step
+OSCILLATION_DEADBAND_DEG = 0.05  # sign changes of e inside ±this don't count
+STEADY_WINDOW_S = 1.0  # steady-state error: mean e over the last second
+TIME_DIGITS = 9  # simulated time accumulates float noise (1.8999999999999015 s); 1 ns is plenty
+
+KEYS = (
+    "rise_time_s",
+    "settling_time_s",
+    "settling_time_abs_s",
+    "overshoot_pct",
+    "oscillations",
+    "steady_state_error_deg",
+    "final_angle_deg",
+)
+
+
+def _settling_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
+    """Time (from t[0]) after which |err| stays ≤ band; None if the last sample is outside."""
+    outside = np.flatnonzero(np.abs(err) > band)
+    if outside.size == 0:
+        return 0.0
+    last = outside[-1]
+    if last == len(t) - 1:
+        return None
+    return round(float(t[last + 1] - t[0]), TIME_DIGITS)
+
+
+def _first_reach(progress: np.ndarray, level: float) -> int | None:
+    hit = np.flatnonzero(progress >= level)
+    return int(hit[0]) if hit.size else None
+
+
+def count_oscillations(err_deg: np.ndarray, deadband_deg: float = OSCILLATION_DEADBAND_DEG) -> int:
+    """Sign changes of the error, ignoring samples inside ±deadband."""
+    s = np.sign(err_deg) * (np.abs(err_deg) > deadband_deg)
+    s = s[s != 0]
+    return int(np.count_nonzero(s[1:] != s[:-1]))
+
+
+def step_info(time_s, angle_deg, target_deg: float, initial_deg: float) -> dict:
+    """Metrics of a step from ``initial_deg`` to ``target_deg``; time_s, angle_deg shape (n,).
+
+    e = target − angle. Returns the :data:`KEYS`: rise time 10–90% of the step (s), settling
+    time into 2% of the step and into 0.5° (s), overshoot past the target in % of the step,
+    oscillations (sign changes of e outside ±0.05°), steady-state error (mean e over the last
+    1 s, deg) and the final angle (deg).
+    """
+    t = np.asarray(time_s, dtype=float)
+    y = np.asarray(angle_deg, dtype=float)
+    out: dict = dict.fromkeys(KEYS)
+    if t.size == 0 or not np.all(np.isfinite(y)):
+        if t.size and np.isfinite(y[-1]):
+            out["final_angle_deg"] = float(y[-1])
+        return out
+    err = target_deg - y
+    step = target_deg - initial_deg
+    out["final_angle_deg"] = float(y[-1])
+    out["oscillations"] = count_oscillations(err)
+    out["steady_state_error_deg"] = float(np.mean(err[t >= t[-1] - STEADY_WINDOW_S]))
+    out["settling_time_abs_s"] = _settling_time(t, err, SETTLING_ABS_DEG)
+    if step == 0.0:
+        return out  # no step: rise, 2% band and overshoot are undefined
+    out["settling_time_s"] = _settling_time(t, err, SETTLING_FRACTION * abs(step))
+    progress = (y - initial_deg) / step  # 0 at the start, 1 on the target, either direction
+    lo, hi = _first_reach(progress, RISE_LOW), _first_reach(progress, RISE_HIGH)
+    if lo is not None and hi is not None:
+        out["rise_time_s"] = round(float(t[hi] - t[lo]), TIME_DIGITS)
+    out["overshoot_pct"] = float(max(0.0, np.max(progress) - 1.0) * 100.0)
+    return out
+
+
+def _finite_or_none(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def trial_metrics(trial) -> dict:
+    """:func:`step_info` of a :class:`armlab.trial.Trial`, plus ``diverged`` and, for the EPC
+    family, ``feedforward`` = {"flexor": a*, "extensor": a_ant}."""
+    v = trial.values
+    out = step_info(trial.time, trial.angle_deg, v["target_deg"], v["initial_deg"])
+    if trial.diverged:  # a run that failed has not settled, whatever its last samples say
+        out["settling_time_s"] = out["settling_time_abs_s"] = None
+    out["diverged"] = bool(trial.diverged)
+    if "ctrl.feedforward.flexor" in trial.columns and len(trial.data):
+        out["feedforward"] = {
+            m: float(trial.column(f"ctrl.feedforward.{m}")[-1]) for m in ("flexor", "extensor")
+        }
+    return {k: _finite_or_none(x) for k, x in out.items()}

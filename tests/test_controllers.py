@@ -1,0 +1,176 @@
+"""The EPC family against DESIGN §3: reference solutions, closed-loop outcomes, switching."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from armlab import params as P
+from armlab.controllers import CONTROLLERS, make_controller
+from armlab.controllers.epc import EquilibriumPredictor, plant_values, solve_equilibrium
+from armlab.sim import Snapshot
+from armlab.trial import run_trial
+
+EVERY = 10  # record every 10 ms: enough for end states and switch times
+
+
+def values(**kw):
+    return P.resolve({k.replace("__", "."): v for k, v in kw.items()})
+
+
+def run(controller, duration, **kw):
+    return run_trial(values(**kw), controller, duration, record_every=EVERY)
+
+
+def test_every_paper_controller_is_registered():
+    expected = {"constant", "epc", "epc-gsc", "fepc", "fepc-gsc", "fepc-freeze-gsc", "fepc-then-gsc"}
+    assert expected <= set(CONTROLLERS)
+    declared = {p.group for p in P.PARAMS}
+    for name, cls in CONTROLLERS.items():
+        assert set(cls.groups) <= declared, f"{name} reads an undeclared group"
+
+
+# --- EPC predictor -----------------------------------------------------------------------------
+@pytest.mark.parametrize("a_ant, a_star", [(0.05, 0.2091), (0.10, 0.2457), (0.20, 0.3201)])
+def test_epc_matches_reference_activation(a_ant, a_star):
+    eq = solve_equilibrium(values(antagonist_activation=a_ant))
+    assert eq.reachable
+    assert eq.activation == (pytest.approx(a_star, abs=1e-3), a_ant)
+    assert abs(eq.residual) < 1e-6  # N·m
+
+
+def test_epc_torque_balance_checked_independently():
+    """Recompute the static torque from the predictor's forces and MuJoCo's gravity."""
+    v = values(antagonist_activation=0.1)
+    eq = solve_equilibrium(v)
+    torque = sum(r * f for r, f in zip(eq.moment_arm, eq.tendon_force))
+    assert abs(torque - eq.gravity_torque) < 1e-6
+    assert eq.gravity_torque == pytest.approx(2.636, abs=2e-3)  # DESIGN §1
+    assert eq.stiffness == pytest.approx(2.04, abs=0.02)  # DESIGN §3, N·m/rad
+
+
+def test_fepc_at_rest_on_target_outputs_the_epc_step():
+    v = values()
+    ctrl = make_controller("fepc")
+    ctrl.reset(v)
+    eq = ctrl.eq
+    l0 = (v["flexor.optimal_fiber_length"], v["extensor.optimal_fiber_length"])
+    lm = tuple(n * l for n, l in zip(eq.fiber_length_norm, l0))
+    z = (0.0, 0.0)
+    snap = Snapshot(0.0, eq.target_rad, 0.0, z, eq.activation, lm, eq.fiber_length_norm, z, z, z, z, z, z, z)
+    assert ctrl.compute(snap) == pytest.approx(eq.activation, abs=1e-12)
+    stretched = Snapshot(0.0, eq.target_rad, 0.0, z, eq.activation, lm,
+                         (eq.fiber_length_norm[0] + 0.01, eq.fiber_length_norm[1]), z, (0.02, 0.0), z, z, z, z, z)
+    u = ctrl.compute(stretched)
+    assert u[0] == pytest.approx(eq.activation[0] + v["fepc.k_l"] * 0.01 + v["fepc.k_v"] * 0.02, abs=1e-12)
+
+
+# --- closed loop ------------------------------------------------------------------------------
+def test_epc_gsc_reaches_target_with_defaults():
+    # The small band's Ki (0.2 × 0.12/rad) is slow: within 0.1° after ~15 s (DESIGN §3 defaults).
+    trial = run("epc-gsc", 20.0)
+    assert not trial.diverged
+    assert abs(trial.final_angle_deg - 75.0) < 0.1
+
+
+def true_rest_angle(v):
+    """Where the *plant* (with its real payload and strength) rests under EPC's activations,
+    without friction: the root of its net static torque near the target."""
+    eq = solve_equilibrium(v)
+    plant = EquilibriumPredictor(plant_values(v))
+    return math.degrees(brentq(lambda q: plant.net_torque(q, eq.activation), math.radians(20), math.radians(125)))
+
+
+@pytest.mark.parametrize(
+    "error, sign",
+    [({"model_error.payload_kg": 0.2}, +1), ({"model_error.strength_pct": 10.0}, +1),
+     ({"model_error.strength_pct": -10.0}, -1)],
+)
+def test_epc_model_error_leaves_predicted_steady_error(error, sign):
+    """Without friction, EPC's only error is its model's: sign and size as the plant's statics say.
+    An unknown payload or an overestimated strength leaves the arm short (e > 0)."""
+    v = P.resolve({"friction_loss": 0.0, **error})
+    trial = run_trial(v, "epc", 15.0, record_every=EVERY)
+    e = 75.0 - trial.final_angle_deg
+    assert np.sign(e) == sign and abs(e) > 1.0
+    assert trial.final_angle_deg == pytest.approx(true_rest_angle(v), abs=0.2)
+
+
+def test_epc_without_model_error_or_friction_hits_target():
+    trial = run("epc", 15.0, friction_loss=0.0)
+    assert abs(trial.final_angle_deg - 75.0) < 0.05
+
+
+@pytest.mark.parametrize("error", [{"model_error__payload_kg": 0.2}, {"model_error__strength_pct": 10.0}])
+def test_epc_model_error_adds_to_the_friction_shortfall(error):
+    base = run("epc", 10.0).final_angle_deg  # friction alone leaves the arm short of 75°
+    assert base < 75.0
+    assert run("epc", 10.0, **error).final_angle_deg < base - 1.0
+
+
+@pytest.fixture(scope="module")
+def scheme_runs():
+    return {
+        (c, a): run(c, 10.0, antagonist_activation=a)
+        for c in ("fepc-freeze-gsc", "fepc-then-gsc")
+        for a in (0.05, 0.1, 0.2)
+    }
+
+
+@pytest.mark.parametrize("controller", ["fepc-freeze-gsc", "fepc-then-gsc"])
+@pytest.mark.parametrize("a_ant", [0.05, 0.1, 0.2])
+def test_segmented_schemes_reach_target(scheme_runs, controller, a_ant):
+    trial = scheme_runs[(controller, a_ant)]
+    assert not trial.diverged
+    assert abs(trial.final_angle_deg - 75.0) < 0.1
+
+
+def test_scheme1_switches_when_error_falls_below_e_fix(scheme_runs):
+    trial = scheme_runs[("fepc-freeze-gsc", 0.1)]
+    seg, err = trial.column("ctrl.segment"), np.abs(75.0 - trial.angle_deg)
+    k = int(np.argmax(seg > 0.5))
+    assert seg[0] == 0 and seg[-1] == 1 and np.all(seg[k:] == 1)
+    e_fix = P.BY_NAME["scheme.e_fix_deg"].default
+    assert np.all(err[:k] >= e_fix - 0.5)  # recorded every 10 ms: allow the last 10 ms of motion
+    assert err[k] < e_fix
+    # frozen: no more length feedback, the flexor gets a* plus the PID only
+    ff, p, i, d = (trial.column(f"ctrl.{s}")[k + 1:] for s in ("feedforward.flexor", "p", "i", "d"))
+    assert np.all(trial.column("ctrl.reflex.flexor")[k + 1:] == 0.0)
+    u = trial.column("excitation.flexor")[k + 1:]  # a row holds the step's u and the signals behind it
+    assert u == pytest.approx(np.clip(ff + p + i + d, 0.01, 1), abs=1e-12)
+
+
+def test_scheme1_threshold_moves_the_switch():
+    early = run("fepc-freeze-gsc", 3.0, scheme__e_fix_deg=10.0).column("ctrl.switch_time")[-1]
+    late = run("fepc-freeze-gsc", 3.0, scheme__e_fix_deg=1.0).column("ctrl.switch_time")[-1]
+    assert early < late < 3.0
+
+
+def test_scheme2_switches_only_after_the_joint_is_still(scheme_runs):
+    trial = scheme_runs[("fepc-then-gsc", 0.1)]
+    t_switch = trial.column("ctrl.switch_time")[-1]
+    assert 0.2 < t_switch < 10.0
+    t, speed = trial.time, np.degrees(np.abs(trial.column("velocity")))
+    before = (t > t_switch - 0.2 + 0.011) & (t < t_switch - 0.011)
+    assert np.all(speed[before] < 0.5)
+    assert np.any(speed[t < t_switch - 0.2] >= 0.5)  # it moved before it was still
+    on = trial.column("ctrl.segment")
+    assert np.all(on[t < t_switch - 0.011] == 0) and np.all(on[t > t_switch + 0.011] == 1)
+    longer = run("fepc-then-gsc", 10.0, scheme__still_time_s=1.0).column("ctrl.switch_time")[-1]
+    assert longer > t_switch + 0.5
+
+
+def test_gsc_bands_and_gate_follow_the_error():
+    trial = run("epc-gsc", 5.0)
+    # a row's signals come from the snapshot 1 ms before its angle: keep 0.3° off the thresholds
+    err = np.abs(75.0 - trial.angle_deg)
+    band, gate = trial.column("ctrl.band"), trial.column("ctrl.gate_open")
+    far, mid, near = err > 5.3, (err < 4.7) & (err > 1.3), err < 0.7
+    far[0] = False  # the first row is recorded before any compute
+    assert far.any() and mid.any() and near.any()
+    assert np.all(gate[far] == 0) and np.all(band[far] == 0)
+    assert np.all(gate[mid] == 1) and np.all(band[mid] == 2)
+    assert np.all(band[near] == 1)
+    wide = run("epc-gsc", 5.0, gsc__gate_deg=130.0)
+    assert np.any(wide.column("ctrl.band") == 3)  # ungated, the large band runs too
