@@ -1,0 +1,70 @@
+"""Presets: named layers over the defaults, listed by `armlab presets`, applied by --preset."""
+
+import json
+
+import pytest
+
+from armlab import params as P
+from armlab.cli import main
+from armlab.metrics import trial_metrics
+from armlab.presets import PRESETS, preset_values
+from armlab.trial import run_trial
+
+FIGURES = ("arm26", "fig6", "fig7", "fig8", "fig9", "fig11", "fig12")
+
+
+def test_one_preset_per_figure_with_a_plant():
+    assert tuple(PRESETS) == FIGURES
+    assert preset_values("arm26") == {}  # arm26 is the defaults
+
+
+@pytest.mark.parametrize("name", FIGURES)
+def test_preset_resolves_and_explains_its_changes(name):
+    p = PRESETS[name]
+    values = P.resolve(preset_values(name))
+    for k, v in p.values.items():
+        assert values[k] == v
+    assert p.summary and "\n" not in p.summary
+    if any(k.endswith("max_contraction_velocity") for k in p.values):
+        assert "Vmax" in p.why and "damp" in p.why  # says what it changes and why
+
+
+def test_preset_values_is_a_copy():
+    preset_values("fig6")["payload_kg"] = 99.0
+    assert PRESETS["fig6"].values["payload_kg"] != 99.0
+
+
+def test_unknown_preset_is_a_one_line_param_error():
+    with pytest.raises(P.ParamError) as exc:
+        preset_values("fig99")
+    assert "fig99" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_cli_lists_presets_one_line_each(capsys):
+    assert main(["presets"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [ln.split()[0] for ln in lines] == list(FIGURES)
+
+
+def test_cli_set_overrides_preset(capsys):
+    rc = main(["run", "--preset", "fig6", "--set", "friction_loss=0.1", "--controller", "epc",
+               "--duration", "0.05", "--json"])
+    assert rc == 0
+    params = json.loads(capsys.readouterr().out)["parameters"]
+    assert params["friction_loss"] == 0.1
+    assert params["payload_kg"] == PRESETS["fig6"].values["payload_kg"]
+
+
+def test_cli_unknown_preset_exits_2(capsys):
+    assert main(["run", "--preset", "fig99"]) == 2
+    assert "unknown preset" in capsys.readouterr().err
+
+
+def test_fig6_plant_makes_epc_oscillate_where_arm26_does_not():
+    """The purpose of the less damped plant: EPC swings past the target and back."""
+    def epc(name):
+        return trial_metrics(run_trial(P.resolve(preset_values(name)), "epc", 5.0, record_every=5))
+
+    arm26, fig6 = epc("arm26"), epc("fig6")
+    assert arm26["oscillations"] == 0 and arm26["overshoot_pct"] == 0.0
+    assert fig6["oscillations"] >= 2 and fig6["overshoot_pct"] > 10.0
