@@ -1,0 +1,71 @@
+"""``armlab serve``: the browser lab, until Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import signal
+import sys
+import threading
+
+LOOPBACK_NAMES = ("localhost",)
+
+
+def is_loopback(host: str) -> bool:
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="open the interactive lab in a browser")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="interface to listen on (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free port)")
+    p.add_argument("--preset", help="start from a named parameter set (see `armlab presets`)")
+    p.add_argument("--controller", help="start with this controller (default: the preset's, else constant)")
+    p.add_argument("--model", help="MJCF path (default: models/elbow.xml)")
+    p.set_defaults(func=cmd_serve, sets=[])
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from ..cli import resolve_values
+    from ..controllers import CONTROLLERS
+    from .app import LabApp
+
+    values = resolve_values(args)
+    controller = args.controller or _preset_controller(args.preset) or "constant"
+    if controller not in CONTROLLERS:
+        print(f"armlab: unknown controller '{controller}'; choose from {', '.join(CONTROLLERS)}", file=sys.stderr)
+        return 2
+    if not is_loopback(args.host):
+        print(f"armlab: warning: listening on {args.host}: anyone who can reach this machine can control the lab",
+              file=sys.stderr)
+    app = LabApp(host=args.host, port=args.port, values=values, controller=controller, model_path=args.model)
+    app.start()
+    print(f"armlab lab: {app.url}  (Ctrl-C to stop)", flush=True)
+    done = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: done.set())
+    try:
+        while not done.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        print("armlab lab: stopping", flush=True)
+        app.stop()
+    return 0
+
+
+def _preset_controller(name: str | None) -> str | None:
+    if not name:
+        return None
+    try:
+        from ..presets import PRESETS
+    except ImportError:
+        return None
+    return getattr(PRESETS.get(name), "controller", None)

@@ -1,0 +1,493 @@
+"""The lab's simulation loop: one thread owns the arm, everything else sends it commands.
+
+No viser here. GUI callbacks (any thread, any order) call the command methods, which validate
+and queue; the loop thread applies queued commands between 1 ms physics steps, paces the steps
+to wall-clock × speed, records the run, and publishes an immutable :class:`LabStatus`. Nothing
+a user sets can end the thread: a diverged arm or a failing controller pauses the run with the
+reason, and the next Reset starts clean.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .. import params as P
+from ..controllers import CONTROLLERS, make_controller
+from ..sim import ArmSim, Snapshot
+from .program import TargetProgram
+
+try:  # the plant also carries the payload the EPC predictor is not told about (model_error.*)
+    from ..controllers.epc import plant_values
+except ImportError:  # a build without the EPC family
+    def plant_values(values: dict[str, float]) -> dict[str, float]:
+        return dict(values)
+from .record import RunRecord
+
+SPEED_RANGE = (0.1, 10.0)  # × real time
+RECORD_EVERY = 10  # steps per recorded row: 10 ms at the 1 ms timestep
+TICK_S = 0.002  # wall time between pacing checks; commands wait at most this long when running
+MAX_LAG_S = 0.25  # wall seconds behind schedule before the pace is re-anchored (frames dropped)
+TRIAL_RANGE_S = (0.1, 120.0)
+PULSE_RANGE = (-20.0, 20.0, 0.001, 2.0)  # N·m min, max; s min, max
+
+TARGET_COLUMN = "lab.target_deg"  # recorded for the plots; not part of the CSV export
+
+
+@dataclass(frozen=True)
+class LabEvent:
+    """Something the user should be told once: ``kind`` is info, warning or error."""
+
+    kind: str
+    title: str
+    message: str
+
+
+@dataclass(frozen=True)
+class LabStatus:
+    """What the UI may know about the simulation at one moment (a copy, never live state)."""
+
+    snapshot: Snapshot
+    target_deg: float
+    values: dict[str, float]
+    controller: str
+    playing: bool
+    speed: float
+    paused_reason: str  # why the loop stopped itself ("" when the user paused or it is running)
+    diverged: bool
+    trial_running: bool
+    whole_run: bool  # the record is a finished trial: plot all of it, not a rolling window
+    program: TargetProgram
+    pulse_active: bool
+    achieved_speed: float  # simulated s per wall s over the last second of play
+    steps: int  # physics steps since the server started
+    setting: int  # increases when a whole setting is replaced (preset, upload): resync controls
+    version: int  # increases whenever anything above changes
+
+
+@dataclass
+class _Step:
+    """The step response being measured: from when and where to which target."""
+
+    start_s: float
+    initial_deg: float
+    target_deg: float
+
+
+@dataclass
+class _Pace:
+    """Maps wall-clock to simulated time: sim = sim0 + (wall − wall0)·speed."""
+
+    wall0: float = 0.0
+    sim0: float = 0.0
+    samples: list = field(default_factory=list)  # (wall, sim) of the last second, for the rate
+
+    def anchor(self, sim_time: float) -> None:
+        self.wall0, self.sim0 = time.perf_counter(), sim_time
+        self.samples.clear()
+
+    def due(self, speed: float) -> float:
+        return self.sim0 + (time.perf_counter() - self.wall0) * speed
+
+    def sample(self, sim_time: float) -> float:
+        now = time.perf_counter()
+        self.samples.append((now, sim_time))
+        while self.samples and now - self.samples[0][0] > 1.0:
+            self.samples.pop(0)
+        (w0, s0), (w1, s1) = self.samples[0], self.samples[-1]
+        return (s1 - s0) / (w1 - w0) if w1 - w0 > 0.2 else math.nan
+
+
+class LabLoop:
+    """The arm, its controller, the run record and the pacing, owned by one thread."""
+
+    def __init__(self, values: dict[str, float] | None = None, controller: str = "constant",
+                 model_path: str | Path | None = None, record_every: int = RECORD_EVERY):
+        self.model_path = model_path
+        self.record_every = record_every
+        self._values = P.resolve(values or {})
+        self.sim = ArmSim(plant_values(self._values), model_path)  # touched only by the loop thread once started
+        self.dt = self.sim.dt
+        self._commands: queue.Queue[Callable[[], None]] = queue.Queue()
+        self._events: queue.Queue[LabEvent] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._speed = 1.0
+        self._playing = False
+        self._paused_reason = ""
+        self._trial_running = False
+        self._whole_run = False
+        self._program = TargetProgram()
+        self._program_t0 = 0.0
+        self._pulse = (0.0, -1.0)  # torque N·m, end time s
+        self._steps = 0
+        self._version = 0
+        self._setting = 0
+        self._achieved = math.nan
+        self._pace = _Pace()
+        self.record = RunRecord(Snapshot.columns() + [TARGET_COLUMN])
+        self._baseline: dict[str, np.ndarray] | None = None
+        self._baseline_lock = threading.Lock()
+        self._controller_name = ""
+        self._use_controller(controller)
+        self._reset_run()
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> "LabLoop":
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="armlab-sim", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the loop thread and wait for it; safe to call twice."""
+        self._stop.set()
+        self._commands.put(lambda: None)  # wake a paused loop
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # --- commands (any thread) -------------------------------------------------------------------
+    def set_param(self, name: str, value: object) -> float:
+        """Queue one parameter change; raises ParamError at once if it is not valid."""
+        v = P.check_value(name, value)
+        self._commands.put(lambda: self._apply_values({name: v}))
+        return v
+
+    def set_params(self, values: dict[str, object], controller: str | None = None,
+                   reset: bool = True) -> None:
+        """Queue a whole setting (preset, upload); all validated first, so none or all apply."""
+        checked = P.resolve(values)  # defaults for anything unnamed: a setting is complete
+        if controller is not None and controller not in CONTROLLERS:
+            raise P.ParamError(f"unknown controller '{controller}'")
+
+        def apply():
+            self._values = dict(checked)
+            self._values_public = dict(checked)
+            self._setting += 1
+            self.sim.configure(plant_values(self._values))
+            self._use_controller(controller or self._controller_name)
+            if reset:
+                self._reset_run()
+
+        self._commands.put(apply)
+
+    def set_controller(self, name: str) -> None:
+        """Queue a switch of controller; the run restarts from the initial angle."""
+        if name not in CONTROLLERS:
+            raise P.ParamError(f"unknown controller '{name}'; choose from {', '.join(CONTROLLERS)}")
+        self._commands.put(lambda: (self._use_controller(name), self._reset_run()))
+
+    def play(self) -> None:
+        self._commands.put(self._play)
+
+    def pause(self) -> None:
+        self._commands.put(lambda: self._set_playing(False))
+
+    def step(self, n: int = 1) -> None:
+        """Queue ``n`` physics steps taken at once (pauses first)."""
+        self._commands.put(lambda: (self._set_playing(False), self._advance(int(n))))
+
+    def reset(self) -> None:
+        self._commands.put(self._reset_run)
+
+    def set_speed(self, speed: float) -> None:
+        lo, hi = SPEED_RANGE
+        s = float(speed)
+        if not (lo <= s <= hi):
+            raise P.ParamError(f"speed {speed} is outside [{lo:g}, {hi:g}] × real time")
+        self._commands.put(lambda: self._set_speed(s))
+
+    def run_trial(self, duration_s: float) -> None:
+        """Queue a whole trial from the initial angle, simulated as fast as the CPU allows."""
+        lo, hi = TRIAL_RANGE_S
+        d = float(duration_s)
+        if not (lo <= d <= hi):
+            raise P.ParamError(f"trial length {duration_s} s is outside [{lo:g}, {hi:g}] s")
+        self._trial_running = True  # visible at once, so the UI can say "running…"
+        self._commands.put(lambda: self._trial(d))
+
+    def pulse(self, torque_nm: float, duration_s: float) -> None:
+        """Queue a torque pulse on the elbow (flexing positive), e.g. a push on the hand."""
+        tlo, thi, dlo, dhi = PULSE_RANGE
+        if not (tlo <= torque_nm <= thi and dlo <= duration_s <= dhi):
+            raise P.ParamError(f"pulse must be within [{tlo:g}, {thi:g}] N·m for [{dlo:g}, {dhi:g}] s")
+        self._commands.put(lambda: self._start_pulse(float(torque_nm), float(duration_s)))
+
+    def set_program(self, kind: str, other_deg: float = 30.0, period_s: float = 4.0) -> None:
+        try:
+            program = TargetProgram(kind, float(other_deg), float(period_s))
+        except ValueError as exc:
+            raise P.ParamError(str(exc)) from None
+        P.check_value("target_deg", other_deg)
+        self._commands.put(lambda: self._set_program(program))
+
+    def keep_baseline(self) -> None:
+        self._commands.put(self._keep_baseline)
+
+    def clear_baseline(self) -> None:
+        self._commands.put(self._clear_baseline)
+
+    # --- reading (any thread) --------------------------------------------------------------------
+    def status(self) -> LabStatus:
+        return self._status
+
+    def pop_events(self) -> list[LabEvent]:
+        out = []
+        while True:
+            try:
+                out.append(self._events.get_nowait())
+            except queue.Empty:
+                return out
+
+    def baseline(self) -> dict[str, np.ndarray] | None:
+        """The frozen run kept for comparison: column name → array (a shared read-only copy)."""
+        with self._baseline_lock:
+            return self._baseline
+
+    def run_table(self) -> tuple[list[str], np.ndarray]:
+        """The current run as ``armlab run --csv`` has it: (columns, rows), one row per 10 ms."""
+        columns, rows = self.record.table()
+        keep = [i for i, c in enumerate(columns) if not c.startswith("lab.")]
+        return [columns[i] for i in keep], rows[:, keep]
+
+    def step_metrics(self) -> dict | None:
+        """DESIGN §4 metrics of the step being answered now, or None (no step / no metrics module)."""
+        step, status = self._step, self._status
+        if status.program.kind == "sine":
+            return None
+        try:
+            from ..metrics import step_info
+        except ImportError:
+            return None
+        columns, rows = self.record.since("time", step.start_s)
+        if len(rows) < 3:
+            return None
+        t = rows[:, columns.index("time")] - step.start_s
+        q = np.degrees(rows[:, columns.index("angle")])
+        try:
+            return step_info(t, q, step.target_deg, step.initial_deg)
+        except Exception:  # a metric must never take the UI down
+            return None
+
+    def wait_for(self, predicate: Callable[[LabStatus], bool], timeout: float = 10.0) -> bool:
+        """Block until ``predicate(status)`` holds (True) or ``timeout`` wall seconds pass."""
+        end = time.perf_counter() + timeout
+        while time.perf_counter() < end:
+            if predicate(self._status):
+                return True
+            time.sleep(0.005)
+        return predicate(self._status)
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        """Wait until every command queued so far has been applied."""
+        done = threading.Event()
+        self._commands.put(done.set)
+        return done.wait(timeout)
+
+    # --- the loop thread -------------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._tick()
+            except Exception as exc:  # last line of defence: report, pause, keep serving
+                self._fail("Simulation error", f"{type(exc).__name__}: {exc}", exc)
+
+    def _tick(self) -> None:
+        if not self._playing:
+            try:
+                self._commands.get(timeout=0.05)()
+            except queue.Empty:
+                return
+            self._drain()
+            return
+        self._drain()
+        if not self._playing:
+            return
+        due = self._pace.due(self._speed)
+        behind = due - self.sim.time
+        if behind > MAX_LAG_S * self._speed:  # CPU can't keep up: drop the backlog, not the UI
+            self._pace.anchor(self.sim.time)
+            behind = 0.0
+        n = int(behind / self.dt)
+        if n > 0:
+            self._advance(n)
+        self._achieved = self._pace.sample(self.sim.time)
+        self._publish()
+        time.sleep(TICK_S)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                cmd()
+            except P.ParamError as exc:
+                self._events.put(LabEvent("warning", "Not applied", str(exc)))
+            except Exception as exc:
+                self._fail("Command failed", f"{type(exc).__name__}: {exc}", exc)
+        self._publish()
+
+    def _advance(self, n: int) -> None:
+        """Up to ``n`` physics steps; stops early if the arm diverges or the controller fails."""
+        sim, ctrl, data, dof = self.sim, self._ctrl, self.sim.data, self.sim.index.dof
+        snap = self._snap
+        for _ in range(n):
+            t = sim.time
+            target = self._program.target_at(t - self._program_t0, self._values["target_deg"])
+            if target != self._target:
+                self._retarget(target, snap)
+            torque, end = self._pulse
+            data.qfrc_applied[dof] = torque if t < end else 0.0
+            try:
+                u = ctrl.compute(snap)
+            except Exception as exc:
+                self._fail("Controller failed", f"{self._controller_name}: {type(exc).__name__}: {exc}", exc)
+                return
+            if not sim.step(u[0], u[1]):
+                self._snap = sim.snapshot()
+                self._record(self._snap)
+                self._set_playing(False, reason=sim.message)
+                self._events.put(LabEvent("error", "The arm diverged — press Reset",
+                                          f"{sim.message}. The run is paused."))
+                return
+            snap = self._snap = sim.snapshot()
+            self._steps += 1
+            if self._steps % self.record_every == 0:
+                self._record(snap)
+
+    def _record(self, snap: Snapshot) -> None:
+        sig = self._ctrl.signals() if self._signal_names else {}
+        self.record.append(snap.row() + [sig.get(k, math.nan) for k in self._signal_names]
+                           + [self._target])
+
+    def _publish(self) -> None:
+        self._version += 1
+        self._status = LabStatus(
+            snapshot=self._snap, target_deg=self._target, values=self._values_public,
+            controller=self._controller_name, playing=self._playing, speed=self._speed,
+            paused_reason=self._paused_reason, diverged=self.sim.diverged,
+            trial_running=self._trial_running, whole_run=self._whole_run, program=self._program,
+            pulse_active=self.sim.time < self._pulse[1], achieved_speed=self._achieved,
+            steps=self._steps, setting=self._setting, version=self._version,
+        )
+
+    def _fail(self, title: str, message: str, exc: BaseException) -> None:
+        traceback.print_exception(exc)
+        self._trial_running = False
+        self._set_playing(False, reason=message)
+        self._events.put(LabEvent("error", title, message + " — the run is paused; Reset to start again."))
+        self._publish()
+
+    # --- applied in the loop thread ----------------------------------------------------------------
+    def _use_controller(self, name: str) -> None:
+        ctrl = make_controller(name)
+        ctrl.reset(dict(self._values), self.model_path)
+        self._ctrl, self._controller_name = ctrl, name
+
+    def _reset_run(self) -> None:
+        """A new run: the arm at rest at the initial angle, the record and the step restarted."""
+        self._ctrl.reset(dict(self._values), self.model_path)
+        self.sim.reset(self._values["initial_deg"], self._ctrl.initial_activation())
+        self._snap = self.sim.snapshot()
+        self._signal_names = sorted(self._ctrl.signals())
+        self.record.clear(Snapshot.columns() + [f"ctrl.{k}" for k in self._signal_names]
+                          + [TARGET_COLUMN])
+        self._program_t0 = self.sim.time
+        self._target = self._program.target_at(0.0, self._values["target_deg"])
+        self._step = _Step(self.sim.time, self._values["initial_deg"], self._target)
+        self._pulse = (0.0, -1.0)
+        self._paused_reason = ""
+        self._whole_run = False
+        self._values_public = dict(self._values)
+        self._record(self._snap)
+        self._pace.anchor(self.sim.time)
+        self._publish()
+
+    def _apply_values(self, changes: dict[str, float]) -> None:
+        self._values.update(changes)
+        self._values_public = dict(self._values)
+        names = set(changes)
+        self.sim.configure(plant_values(self._values))  # cheap, and always what the plant runs
+        if names - {"target_deg", "initial_deg"}:
+            # The controller reads its parameters at reset; mid-run that restarts its internal
+            # state (integrators) but keeps the arm moving where it is.
+            self._ctrl.reset({**self._values, "target_deg": self._target}, self.model_path)
+        target = self._program.target_at(self.sim.time - self._program_t0, self._values["target_deg"])
+        if target != self._target:
+            self._retarget(target, self._snap)
+
+    def _retarget(self, target: float, snap: Snapshot) -> None:
+        """A new target angle mid-run: tell the controller and start measuring a new step."""
+        self._target = target
+        if hasattr(self._ctrl, "set_target"):
+            self._ctrl.set_target(target)
+        else:
+            self._ctrl.reset({**self._values, "target_deg": target}, self.model_path)
+        self._step = _Step(snap.time, snap.angle_deg, target)
+
+    def _play(self) -> None:
+        if self.sim.diverged:  # nothing to continue from: start over
+            self._reset_run()
+        self._whole_run = False
+        self._set_playing(True)
+
+    def _set_playing(self, playing: bool, reason: str = "") -> None:
+        self._playing = playing
+        self._paused_reason = reason
+        self._pace.anchor(self.sim.time)
+        self._achieved = math.nan
+
+    def _set_speed(self, speed: float) -> None:
+        self._speed = speed
+        self._pace.anchor(self.sim.time)
+
+    def _set_program(self, program: TargetProgram) -> None:
+        self._program = program
+        self._program_t0 = self.sim.time
+
+    def _start_pulse(self, torque: float, duration: float) -> None:
+        self._pulse = (torque, self.sim.time + duration)
+
+    def _trial(self, duration: float) -> None:
+        """Reset, then simulate ``duration`` s without pacing, publishing progress as it goes."""
+        self._trial_running = True
+        self._reset_run()
+        self._playing = False
+        steps = int(round(duration / self.dt))
+        done = 0
+        while done < steps and not self._stop.is_set() and not self.sim.diverged:
+            chunk = min(500, steps - done)
+            self._advance(chunk)
+            done += chunk
+            self._publish()
+            if self._paused_reason:  # controller failed
+                break
+        self._trial_running = False
+        self._whole_run = True
+        self._set_playing(False, reason=self._paused_reason)
+        if not self.sim.diverged and not self._paused_reason:
+            self._events.put(LabEvent("info", "Trial done", f"{duration:g} s simulated; curves show the whole trial."))
+        self._publish()
+
+    def _keep_baseline(self) -> None:
+        columns, rows = self.record.table()
+        with self._baseline_lock:
+            self._baseline = {c: rows[:, i].copy() for i, c in enumerate(columns)}
+
+    def _clear_baseline(self) -> None:
+        with self._baseline_lock:
+            self._baseline = None

@@ -1,0 +1,113 @@
+"""Streaming uPlot charts of the run: angle, muscle drive, tendon force, fiber length.
+
+Each chart is one viser uPlot whose ``data`` is reassigned from the run record (viser has no
+append; reassigning a 2000-point window costs well under a millisecond). x is simulated time.
+A kept baseline run is drawn dashed grey beneath, interpolated onto the current x.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import viser
+import viser.uplot as up
+
+MAX_POINTS = 2000  # per series; longer windows are decimated
+FLEXOR, EXTENSOR, TARGET, BASELINE = "#d9480f", "#1c7ed6", "#2b2b2b", "#9e9e9e"
+
+
+@dataclass(frozen=True)
+class Curve:
+    label: str
+    column: str
+    color: str
+    scale: float = 1.0  # multiply the recorded value (e.g. rad → deg)
+    dash: tuple[float, ...] = ()
+    baseline: bool = True  # overlay this column from the kept baseline
+
+
+DEG = 57.29577951308232
+CHARTS: dict[str, tuple[str, tuple[Curve, ...]]] = {
+    "angle": ("Elbow angle (deg)", (
+        Curve("angle", "angle", "#2f9e44", DEG),
+        Curve("target", "lab.target_deg", TARGET, dash=(6, 4), baseline=False),
+    )),
+    "drive": ("Excitation u and activation a (-)", (
+        Curve("u flexor", "excitation.flexor", FLEXOR, dash=(3, 3), baseline=False),
+        Curve("a flexor", "activation.flexor", FLEXOR),
+        Curve("u extensor", "excitation.extensor", EXTENSOR, dash=(3, 3), baseline=False),
+        Curve("a extensor", "activation.extensor", EXTENSOR),
+    )),
+    "force": ("Tendon force (N)", (
+        Curve("flexor", "tendon_force.flexor", FLEXOR),
+        Curve("extensor", "tendon_force.extensor", EXTENSOR),
+    )),
+    "fiber": ("Normalized fiber length (L/L0)", (
+        Curve("flexor", "fiber_length_norm.flexor", FLEXOR),
+        Curve("extensor", "fiber_length_norm.extensor", EXTENSOR),
+    )),
+}
+
+
+def _series(curves: tuple[Curve, ...], with_baseline: bool) -> tuple[up.Series, ...]:
+    """x, then the baseline curves (drawn first, so beneath), then the live curves."""
+    out = [up.Series(label="t (s)")]
+    for c in curves:
+        if c.baseline:
+            out.append(up.Series(label=f"baseline {c.label}", stroke=BASELINE, width=1.5,
+                                 dash=(4, 4), show=with_baseline))
+    for c in curves:
+        out.append(up.Series(label=c.label, stroke=c.color, width=2, **({"dash": c.dash} if c.dash else {})))
+    return tuple(out)
+
+
+class LivePlots:
+    """The four charts; :meth:`show` draws a slice of the run record (and the baseline).
+
+    uPlot loses a chart's y axis when a series is null throughout, so a missing baseline is
+    drawn as a hidden copy of the live curve rather than as NaN.
+    """
+
+    def __init__(self, server: viser.ViserServer, height: int = 170):
+        self.handles: dict[str, viser.GuiUplotHandle] = {}
+        self._with_baseline = False
+        for key, (title, curves) in CHARTS.items():
+            n = 1 + len(curves) + sum(c.baseline for c in curves)
+            empty = tuple(np.zeros(2) for _ in range(n))
+            self.handles[key] = server.gui.add_uplot(
+                data=empty, series=_series(curves, False), title=title, height=height,
+                scales={"x": up.Scale(time=False)}, legend=up.Legend(show=True, live=False),
+            )
+
+    def show(self, columns: list[str], rows: np.ndarray, baseline: dict[str, np.ndarray] | None) -> None:
+        """Draw ``rows`` (record columns ``columns``), thinned to MAX_POINTS."""
+        if len(rows) < 2:
+            return
+        if bool(baseline) != self._with_baseline:
+            self._with_baseline = bool(baseline)
+            for key, (_, curves) in CHARTS.items():
+                self.handles[key].series = _series(curves, self._with_baseline)
+        stride = max(1, -(-len(rows) // MAX_POINTS))
+        rows = rows[::stride]
+        col = {c: i for i, c in enumerate(columns)}
+        x = rows[:, col["time"]]
+        for key, (_, curves) in CHARTS.items():
+            live = {c: rows[:, col[c.column]] * c.scale if c.column in col else np.zeros_like(x) for c in curves}
+            data = [x] + [self._baseline(baseline, c, x, live[c]) for c in curves if c.baseline]
+            data += [live[c] for c in curves]
+            self.handles[key].data = tuple(np.ascontiguousarray(d, dtype=np.float64) for d in data)
+
+    def curve(self, chart: str, label: str) -> np.ndarray:
+        """The y data a chart shows now for the series labelled ``label`` (for tests, bench)."""
+        h = self.handles[chart]
+        labels = [s.get("label") for s in h.series]
+        return np.asarray(h.data[labels.index(label)])
+
+    @staticmethod
+    def _baseline(baseline, c: Curve, x: np.ndarray, live: np.ndarray) -> np.ndarray:
+        if baseline and c.column in baseline and len(baseline["time"]) >= 2:
+            y = np.interp(x, baseline["time"], baseline[c.column] * c.scale, left=np.nan, right=np.nan)
+            if np.isfinite(y).any():
+                return y
+        return live

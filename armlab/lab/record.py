@@ -1,0 +1,68 @@
+"""The record of the current run: a bounded numpy buffer of rows, safe to read while written."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+
+class RunRecord:
+    """Rows of floats under fixed column names; the oldest rows drop out past ``capacity``.
+
+    Written by the simulation thread, read by the UI thread; every access takes the lock and
+    readers get copies, so a reader never sees a half-written row.
+    """
+
+    def __init__(self, columns: list[str], capacity: int = 60_000):
+        self.columns = list(columns)
+        self._col = {c: i for i, c in enumerate(self.columns)}
+        self._buf = np.empty((capacity, len(self.columns)))
+        self._start = 0  # index of the oldest row in the ring
+        self._count = 0
+        self._lock = threading.RLock()
+
+    def __len__(self) -> int:
+        return self._count
+
+    @property
+    def capacity(self) -> int:
+        return self._buf.shape[0]
+
+    def append(self, row: list[float]) -> None:
+        with self._lock:
+            cap = self.capacity
+            i = (self._start + self._count) % cap
+            self._buf[i] = row
+            if self._count < cap:
+                self._count += 1
+            else:
+                self._start = (self._start + 1) % cap
+
+    def clear(self, columns: list[str] | None = None) -> None:
+        with self._lock:
+            if columns is not None and columns != self.columns:
+                self.columns = list(columns)
+                self._col = {c: i for i, c in enumerate(self.columns)}
+                self._buf = np.empty((self.capacity, len(self.columns)))
+            self._start = 0
+            self._count = 0
+
+    def rows(self, last: int | None = None) -> np.ndarray:
+        """A copy of the newest ``last`` rows (all when None), oldest first."""
+        with self._lock:
+            n = self._count if last is None else min(last, self._count)
+            first = (self._start + self._count - n) % self.capacity
+            idx = (first + np.arange(n)) % self.capacity
+            return self._buf[idx].copy()
+
+    def table(self, last: int | None = None) -> tuple[list[str], np.ndarray]:
+        """(columns, rows) read together, so a reset in between cannot mismatch them."""
+        with self._lock:
+            return list(self.columns), self.rows(last)
+
+    def since(self, column: str, value: float) -> tuple[list[str], np.ndarray]:
+        """(columns, rows whose ``column`` ≥ value), e.g. the rows since a step began."""
+        columns, data = self.table()
+        return columns, data[data[:, columns.index(column)] >= value] if len(data) else data
+

@@ -1,0 +1,292 @@
+"""A MuJoCo model drawn in a viser scene: bodies, every geom type, tendons, a target ghost.
+
+Built from the compiled MJCF alone (nothing here knows it is an elbow). The scene keeps its own
+``MjData`` for kinematics — it is told the joint angle by a snapshot and never touches the
+simulation's data. One node per body is moved each frame; geoms hang under their body.
+Tendons follow their wrap path (arcs around wrapping geoms) and are coloured by activation
+like MuJoCo's viewer: from (0.2, 0.25, 0.2) at rest to (0.9, 0.4, 0.2) fully active.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import viser
+
+from ..plant import PlantIndex
+
+REST_RGB = np.array([0.2, 0.25, 0.2])
+ACTIVE_RGB = np.array([0.9, 0.4, 0.2])
+GHOST_OPACITY = 0.22
+GHOST_RGB = (90, 170, 255)
+SKELETON_OPACITY = 0.6  # see-through bones: the tendons run inside the upper arm's capsule
+DIAL_STEP_DEG = 30  # angle labels around the joint every this many degrees
+TENDON_POINTS = 40  # every tendon drawn as this many points, so the line node keeps its size
+ARC_POINTS = 12  # points on each arc around a wrapping geom
+
+
+def activation_rgb(a: float) -> tuple[int, int, int]:
+    """MuJoCo viewer colour of a muscle at activation ``a`` ∈ [0, 1], as 0–255 RGB."""
+    a = min(1.0, max(0.0, a))
+    return tuple(int(round(255 * c)) for c in REST_RGB + a * (ACTIVE_RGB - REST_RGB))
+
+
+def _capsule_mesh(radius: float, half_length: float, n_lat: int = 16, n_lon: int = 24):
+    """A capsule along z (a sphere when ``half_length`` is 0): hemispheres apart by 2·half_length."""
+    rows = [(math.pi * i / n_lat, half_length) for i in range(n_lat // 2 + 1)]
+    rows += [(math.pi * i / n_lat, -half_length) for i in range(n_lat // 2, n_lat + 1)]
+    phi = 2 * math.pi * np.arange(n_lon) / n_lon
+    verts = np.concatenate([
+        np.stack([radius * math.sin(th) * np.cos(phi), radius * math.sin(th) * np.sin(phi),
+                  np.full(n_lon, radius * math.cos(th) + shift)], axis=1)
+        for th, shift in rows
+    ])
+    faces = []
+    for r in range(len(rows) - 1):
+        for j in range(n_lon):
+            a, b = r * n_lon + j, r * n_lon + (j + 1) % n_lon
+            faces += [(a, a + n_lon, b), (b, a + n_lon, b + n_lon)]
+    return verts.astype(np.float32), np.asarray(faces, dtype=np.uint32)
+
+
+def _quat(xmat: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.asarray(xmat, dtype=float).ravel())
+    return q
+
+
+def _rgb(rgba: np.ndarray) -> tuple[int, int, int]:
+    return tuple(int(round(255 * c)) for c in rgba[:3])
+
+
+class MujocoScene:
+    """Viser nodes mirroring one MuJoCo model; call :meth:`update` with the joint angle."""
+
+    def __init__(self, server: viser.ViserServer, model: mujoco.MjModel, index: PlantIndex,
+                 root: str = "/arm"):
+        self.server, self.model, self.index, self.root = server, model, index, root
+        self.data = mujoco.MjData(model)
+        self.ghost_data = mujoco.MjData(model)
+        self.moving = [b for b in range(model.nbody) if self._moves(b)]
+        self.payload_bodies = self._subtree(index.payload_body) if index.payload_body >= 0 else set()
+        server.scene.set_up_direction("+z")
+        self.bodies = {b: server.scene.add_frame(self._body_name(b), show_axes=False)
+                       for b in range(1, model.nbody)}
+        self.ghosts = {b: server.scene.add_frame(self._body_name(b, ghost=True), show_axes=False)
+                       for b in self.moving if b not in self.payload_bodies}
+        self.geoms: dict[int, list] = {}
+        for g in range(model.ngeom):
+            b = int(model.geom_bodyid[g])
+            if model.geom_rgba[g, 3] == 0 and model.geom_matid[g] < 0:
+                continue  # invisible in MuJoCo too
+            handles = [self._add_geom(g, self._body_name(b) if b else root)]
+            if b in self.ghosts:
+                handles.append(self._add_geom(g, self._body_name(b, ghost=True), ghost=True))
+            self.geoms[g] = handles
+        self.tendons = {
+            t: server.scene.add_line_segments(
+                f"{root}/tendon_{self._name(mujoco.mjtObj.mjOBJ_TENDON, t)}",
+                points=np.zeros((TENDON_POINTS - 1, 2, 3), np.float32),
+                colors=np.zeros((TENDON_POINTS - 1, 2, 3), np.uint8),
+                thickness=max(2.0 * float(model.tendon_width[t]), 0.010),
+            )
+            for t in range(model.ntendon)
+        }
+        self.target_label = server.scene.add_label(f"{root}/target_label", "target", font_screen_scale=0.9)
+        self._payload_visible: bool | None = None
+        self._reach_geoms = [g for g in self.geoms if int(model.geom_bodyid[g]) in self.ghosts]
+        self._add_dial()
+        self.frame_camera()
+
+    # --- building ------------------------------------------------------------------------------
+    def _name(self, kind, i: int) -> str:
+        return mujoco.mj_id2name(self.model, kind, i) or f"{i}"
+
+    def _body_name(self, b: int, ghost: bool = False) -> str:
+        return f"{self.root}/{'ghost' if ghost else 'body'}_{self._name(mujoco.mjtObj.mjOBJ_BODY, b)}"
+
+    def _moves(self, b: int) -> bool:
+        m = self.model
+        while b > 0:
+            if m.body_jntnum[b] > 0:
+                return True
+            b = int(m.body_parentid[b])
+        return False
+
+    def _subtree(self, root: int) -> set[int]:
+        return {b for b in range(self.model.nbody) if self._descends(b, root)}
+
+    def _descends(self, b: int, root: int) -> bool:
+        while b > 0 and b != root:
+            b = int(self.model.body_parentid[b])
+        return b == root
+
+    def _add_geom(self, g: int, parent: str, ghost: bool = False):
+        m = self.model
+        kind, size = int(m.geom_type[g]), m.geom_size[g]
+        rgba = m.mat_rgba[m.geom_matid[g]] if m.geom_matid[g] >= 0 else m.geom_rgba[g]
+        color = GHOST_RGB if ghost else _rgb(rgba)
+        opacity = GHOST_OPACITY if ghost else min(float(rgba[3]), SKELETON_OPACITY)
+        name = f"{parent}/geom_{self._name(mujoco.mjtObj.mjOBJ_GEOM, g)}"
+        pose = dict(position=tuple(m.geom_pos[g]), wxyz=tuple(m.geom_quat[g]))
+        sc = self.server.scene
+        T = mujoco.mjtGeom
+        if kind == T.mjGEOM_SPHERE:
+            return sc.add_icosphere(name, radius=float(size[0]), color=color, opacity=opacity, **pose)
+        if kind == T.mjGEOM_ELLIPSOID:
+            return sc.add_icosphere(name, radius=1.0, scale=tuple(float(s) for s in size[:3]),
+                                    color=color, opacity=opacity, **pose)
+        if kind == T.mjGEOM_BOX:
+            return sc.add_box(name, dimensions=tuple(2 * size[:3]), color=color, opacity=opacity, **pose)
+        if kind == T.mjGEOM_CYLINDER:
+            return sc.add_cylinder(name, radius=float(size[0]), height=2 * float(size[1]),
+                                   color=color, opacity=opacity, **pose)
+        if kind == T.mjGEOM_CAPSULE:
+            v, f = _capsule_mesh(float(size[0]), float(size[1]))
+            return sc.add_mesh_simple(name, v, f, color=color, opacity=opacity, **pose)
+        if kind == T.mjGEOM_MESH:
+            mid = int(m.geom_dataid[g])
+            v0, nv = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+            f0, nf = m.mesh_faceadr[mid], m.mesh_facenum[mid]
+            return sc.add_mesh_simple(name, m.mesh_vert[v0:v0 + nv].astype(np.float32),
+                                      m.mesh_face[f0:f0 + nf].astype(np.uint32),
+                                      color=color, opacity=opacity, **pose)
+        if kind == T.mjGEOM_PLANE:
+            w = 2 * float(size[0]) if size[0] > 0 else 2.0
+            h = 2 * float(size[1]) if size[1] > 0 else 2.0
+            return sc.add_grid(name, width=w, height=h, cell_size=max(w, h) / 20, **pose)
+        # hfield, sdf, flex: not drawn, but say so once rather than fail
+        return sc.add_label(name, f"(geom type {kind} not drawn)", **pose)
+
+    def _reach(self, data: mujoco.MjData, angle_rad: float) -> np.ndarray:
+        """World position of the moving part farthest from the joint, at ``angle_rad``."""
+        data.qpos[self.index.qpos] = angle_rad
+        mujoco.mj_kinematics(self.model, data)
+        anchor = data.xanchor[self.index.joint]
+        if not self._reach_geoms:
+            return anchor.copy()
+        pts = data.geom_xpos[self._reach_geoms]
+        return pts[np.argmax(np.linalg.norm(pts - anchor, axis=1))].copy()
+
+    def _add_dial(self) -> None:
+        """Faint angle labels around the joint, every DIAL_STEP_DEG over its range."""
+        lo, hi = (math.degrees(x) for x in self.index.range_rad)
+        if hi - lo > 360:
+            return
+        scratch = mujoco.MjData(self.model)
+        for deg in np.arange(math.ceil(lo / DIAL_STEP_DEG) * DIAL_STEP_DEG, hi + 1e-9, DIAL_STEP_DEG):
+            tip = self._reach(scratch, math.radians(deg))
+            anchor = scratch.xanchor[self.index.joint].copy()
+            at = anchor + 1.18 * (tip - anchor)
+            self.server.scene.add_label(f"{self.root}/dial/{int(deg)}", f"{deg:.0f}°", position=tuple(at),
+                                        font_screen_scale=0.7)
+
+    def frame_camera(self) -> None:
+        """Open on the model's first camera if it has one, else a side view, distanced so the
+        whole range of motion fits the view."""
+        m, d = self.model, self.data
+        mujoco.mj_forward(m, d)  # kinematics and cameras
+        lo, hi = self.index.range_rad
+        scratch = mujoco.MjData(m)
+        swept = [self._reach(scratch, a) for a in np.linspace(max(lo, -math.pi), min(hi, math.pi), 7)]
+        pts = np.concatenate([d.geom_xpos, np.asarray(swept)])
+        centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        radius = max(float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) / 2, 0.1)
+        cam = self.server.initial_camera
+        if m.ncam:
+            forward = -d.cam_xmat[0].reshape(3, 3)[:, 2]
+        else:
+            forward = np.array([-0.3, 1.0, -0.15]) / np.linalg.norm([-0.3, 1.0, -0.15])
+        # 1.7: the view is usually narrower than tall, between the two panels
+        distance = 1.7 * radius / math.tan(0.5 * float(cam.fov))
+        cam.position, cam.look_at, cam.up = tuple(centre - distance * forward), tuple(centre), (0.0, 0.0, 1.0)
+
+    # --- per frame -----------------------------------------------------------------------------
+    def update(self, angle_rad: float, target_rad: float, activations: tuple[float, ...],
+               payload_visible: bool) -> None:
+        """Pose the arm at ``angle_rad``, the ghost at ``target_rad``, tint tendons by activation."""
+        m, d, g = self.model, self.data, self.ghost_data
+        d.qpos[self.index.qpos] = angle_rad
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_tendon(m, d)
+        g.qpos[self.index.qpos] = target_rad
+        mujoco.mj_kinematics(m, g)
+        with self.server.atomic():
+            for b, h in self.bodies.items():
+                h.position, h.wxyz = d.xpos[b], d.xquat[b]
+            for b, h in self.ghosts.items():
+                h.position, h.wxyz = g.xpos[b], g.xquat[b]
+            if self._reach_geoms:
+                anchor = g.xanchor[self.index.joint]
+                pts = g.geom_xpos[self._reach_geoms]
+                tip = pts[np.argmax(np.linalg.norm(pts - anchor, axis=1))]
+                self.target_label.position = anchor + 1.05 * (tip - anchor)
+                self.target_label.text = f"target {math.degrees(target_rad):.1f}°"
+            for t, h in self.tendons.items():
+                pts = self._tendon_path(t)
+                h.points = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
+                a = activations[self.index.tendons.index(t)] if t in self.index.tendons else 0.0
+                h.colors = np.broadcast_to(np.array(activation_rgb(a), np.uint8), h.points.shape).copy()
+            if payload_visible != self._payload_visible:
+                self._payload_visible = payload_visible
+                for geom, handles in self.geoms.items():
+                    if int(m.geom_bodyid[geom]) in self.payload_bodies:
+                        for h in handles:
+                            h.visible = payload_visible
+        self.server.flush()
+
+    def _tendon_path(self, t: int) -> np.ndarray:
+        """The tendon's wrap path with arcs around wrapping geoms, as TENDON_POINTS points."""
+        m, d = self.model, self.data
+        adr, num = int(d.ten_wrapadr[t]), int(d.ten_wrapnum[t])
+        xs = d.wrap_xpos.reshape(-1, 3)[adr:adr + num]
+        objs = d.wrap_obj.reshape(-1)[adr:adr + num]  # (n, 2) in MuJoCo 4: flatten like wrap_xpos
+        path = []
+        for i in range(num):
+            if objs[i] == -2:  # pulley: a break in the path; keep drawing the next branch
+                continue
+            path.append(xs[i])
+            if i + 1 < num and objs[i] >= 0 and objs[i + 1] == objs[i]:
+                path += self._arc(int(objs[i]), xs[i], xs[i + 1])
+        if len(path) < 2:
+            path = [d.xpos[0], d.xpos[0]]
+        return _fixed_length(np.asarray(path), TENDON_POINTS)
+
+    def _arc(self, geom: int, p0: np.ndarray, p1: np.ndarray) -> list[np.ndarray]:
+        """Points strictly between p0 and p1 along the surface of a wrapping sphere or cylinder."""
+        d = self.data
+        c, R = d.geom_xpos[geom], d.geom_xmat[geom].reshape(3, 3)
+        a, b = R.T @ (p0 - c), R.T @ (p1 - c)
+        cylinder = self.model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER
+        if cylinder:  # angle around the axis, height along it
+            ra, rb = np.hypot(a[0], a[1]), np.hypot(b[0], b[1])
+            ta, tb = math.atan2(a[1], a[0]), math.atan2(b[1], b[0])
+            dt = (tb - ta + math.pi) % (2 * math.pi) - math.pi  # the short way round
+            out = []
+            for s in np.linspace(0, 1, ARC_POINTS + 2)[1:-1]:
+                th, r = ta + s * dt, ra + s * (rb - ra)
+                out.append(c + R @ np.array([r * math.cos(th), r * math.sin(th), a[2] + s * (b[2] - a[2])]))
+            return out
+        na, nb = np.linalg.norm(a), np.linalg.norm(b)
+        omega = math.acos(float(np.clip(np.dot(a, b) / (na * nb + 1e-12), -1, 1)))
+        if omega < 1e-6:
+            return []
+        out = []
+        for s in np.linspace(0, 1, ARC_POINTS + 2)[1:-1]:
+            v = (math.sin((1 - s) * omega) * a / na + math.sin(s * omega) * b / nb) / math.sin(omega)
+            out.append(c + R @ (v * (na + s * (nb - na))))
+        return out
+
+
+def _fixed_length(path: np.ndarray, n: int) -> np.ndarray:
+    """Exactly ``n`` points: short paths padded with their end point (zero-length segments draw
+    nothing), long ones resampled evenly by length."""
+    if len(path) <= n:
+        return np.concatenate([path, np.repeat(path[-1:], n - len(path), axis=0)])
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    u = np.linspace(0, s[-1], n)
+    return np.stack([np.interp(u, s, path[:, k]) for k in range(3)], axis=1)

@@ -1,0 +1,183 @@
+"""Headless smoke test of the lab server: the loop, its command path, the plots, shutdown.
+
+No browser: the GUI's callbacks are driven server-side (assigning a handle's value runs its
+callbacks as a browser change would), and the loop is commanded exactly as the GUI commands it.
+No timing assertions: the machines are shared and noisy.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+
+from armlab import params as P
+from armlab.controllers import CONTROLLERS
+from armlab.controllers.base import Controller
+from armlab.lab import exchange
+from armlab.lab.app import LabApp
+from armlab.lab.loop import LabLoop
+from armlab.sim import Snapshot
+from armlab.trial import run_trial
+
+
+def _wait(predicate, timeout=20.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+@pytest.fixture
+def app():
+    before = set(threading.enumerate())
+    lab = LabApp(host="127.0.0.1", port=0, controller="epc").start()
+    yield lab
+    lab.stop()
+    # every thread the lab started is gone
+    assert _wait(lambda: not (set(t for t in threading.enumerate() if t.is_alive()) - before), 10.0), \
+        [t.name for t in set(threading.enumerate()) - before]
+
+
+def test_server_runs_commands_and_plots(app):
+    assert app.port > 0 and app.url.startswith("http://127.0.0.1:")
+    loop = app.loop
+    assert not loop.status().playing
+    loop.set_speed(10.0)
+    loop.play()
+    assert loop.wait_for(lambda s: s.snapshot.time > 2.0, 30)
+    s = loop.status()
+    assert s.playing and s.controller == "epc"
+    assert abs(s.snapshot.angle_deg - s.target_deg) < 10.0, "EPC should bring the arm near 75 deg"
+
+    # plots stream from the rolling window and grow
+    assert _wait(lambda: len(app.plots.handles["angle"].data[0]) > 50)
+    t_last = app.plots.handles["angle"].data[0][-1]
+    assert _wait(lambda: app.plots.handles["angle"].data[0][-1] > t_last)
+    assert app.frames > 0 and app.plot_updates > 0
+
+    # the target slider, driven as the browser drives it: the loop retargets, the arm follows
+    app.controls.params["target_deg"].value = 40.0
+    assert loop.wait_for(lambda s: s.target_deg == 40.0, 5)
+    assert loop.wait_for(lambda s: abs(s.snapshot.angle_deg - 40.0) < 10.0, 30)
+    assert loop.status().values["target_deg"] == 40.0
+    assert _wait(lambda: app.plots.curve("angle", "target")[-1] == pytest.approx(40.0))  # target curve
+
+    # a refused value never reaches the loop
+    with pytest.raises(P.ParamError):
+        loop.set_param("target_deg", 500)
+    with pytest.raises(P.ParamError):
+        loop.set_param("no_such_param", 1)
+
+    # run trial: reset, full speed, the whole trial in the plots
+    loop.run_trial(2.0)
+    assert loop.wait_for(lambda s: s.whole_run and not s.trial_running, 30)
+    assert loop.status().snapshot.time == pytest.approx(2.0, abs=1e-6)
+    assert _wait(lambda: app.plots.handles["angle"].data[0][0] == 0.0
+                 and app.plots.handles["angle"].data[0][-1] == pytest.approx(2.0, abs=0.011))
+    metrics = loop.step_metrics()
+    if metrics is not None:  # armlab.metrics present
+        assert metrics["final_angle_deg"] == pytest.approx(loop.status().snapshot.angle_deg, abs=0.1)
+
+    # keep as baseline: frozen curves overlay the next run
+    loop.keep_baseline()
+    loop.flush()
+    assert loop.baseline() is not None and len(loop.baseline()["time"]) > 100
+
+    # the CSV has the columns of `armlab run --csv` for the same controller
+    columns, rows = loop.run_table()
+    headless = run_trial(P.resolve({"target_deg": 40.0}), "epc", 0.01)
+    assert columns == headless.columns
+    assert columns[: len(Snapshot.columns())] == Snapshot.columns()
+    text = exchange.run_csv(columns, rows)
+    assert text.splitlines()[0] == ",".join(columns) and len(text.splitlines()) == len(rows) + 1
+
+
+def test_divergence_pauses_and_reset_recovers(app):
+    loop = app.loop
+    loop.set_controller("constant")
+    loop.set_param("constant.flexor", 1.0)  # full flexor against a silent extensor
+    loop.set_param("constant.extensor", 0.0)
+    loop.set_speed(10.0)
+    loop.play()
+    assert loop.wait_for(lambda s: s.diverged, 30), "this setting should leave the joint range"
+    s = loop.status()
+    assert not s.playing and s.paused_reason
+    assert loop.alive
+    loop.set_param("constant.flexor", 0.2)
+    loop.reset()
+    assert loop.wait_for(lambda s: not s.diverged and not s.paused_reason and s.snapshot.time == 0.0, 5)
+    loop.play()
+    assert loop.wait_for(lambda s: s.snapshot.time > 0.5, 30)
+
+
+class _Boom(Controller):
+    name = "boom"
+    summary = "fails on its third step"
+
+    def reset(self, values, model_path=None):
+        self.n = 0
+
+    def compute(self, snap):
+        self.n += 1
+        if self.n > 2:
+            raise RuntimeError("deliberate test failure")
+        return 0.1, 0.1
+
+
+def test_controller_error_pauses_not_crashes(monkeypatch):
+    monkeypatch.setitem(CONTROLLERS, "boom", _Boom)
+    loop = LabLoop(controller="constant").start()
+    try:
+        loop.set_controller("boom")
+        loop.play()
+        assert loop.wait_for(lambda s: bool(s.paused_reason), 10)
+        s = loop.status()
+        assert "deliberate test failure" in s.paused_reason and not s.playing and loop.alive
+        assert any("Controller failed" in e.title for e in loop.pop_events())
+        loop.set_controller("constant")
+        loop.play()
+        assert loop.wait_for(lambda s: s.playing and s.snapshot.time > 0.2, 10)
+    finally:
+        loop.stop()
+    assert not loop.alive
+
+
+def test_parameter_commands_apply_between_steps():
+    loop = LabLoop(controller="constant").start()
+    try:
+        loop.set_params({"target_deg": 60.0, "payload_kg": 0.5}, controller="epc")
+        loop.flush()
+        s = loop.status()
+        assert s.controller == "epc" and s.values["payload_kg"] == 0.5 and s.target_deg == 60.0
+        loop.step(5)
+        loop.flush()
+        assert loop.status().snapshot.time == pytest.approx(0.005)
+        loop.pulse(5.0, 0.05)  # a push, applied by the loop thread through qfrc_applied
+        loop.step(10)
+        loop.flush()
+        assert loop.status().pulse_active
+        loop.set_program("steps", other_deg=30.0, period_s=1.0)
+        loop.set_speed(10.0)
+        loop.play()
+        assert loop.wait_for(lambda s: s.target_deg == 30.0, 20)  # second half of the period
+    finally:
+        loop.stop()
+
+
+def test_params_upload_is_validated():
+    names = set(CONTROLLERS)
+    good = exchange.params_json(P.defaults(), "epc")
+    values, controller = exchange.parse_params_json(good, names)
+    assert controller == "epc" and values == P.defaults()
+    bad = json.dumps({"values": {"target_deg": 500, "bogus": 1, "payload_kg": "heavy"}, "controller": "x"})
+    with pytest.raises(P.ParamError) as err:
+        exchange.parse_params_json(bad, names)
+    msg = str(err.value)
+    assert "target_deg" in msg and "bogus" in msg and "payload_kg" in msg and "'x'" in msg
+    with pytest.raises(P.ParamError):
+        exchange.parse_params_json(b"not json", names)
