@@ -29,7 +29,7 @@ KEYS = (
 )
 
 
-def _settling_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
+def settling_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
     """Time (from t[0]) after which |err| stays ≤ band; None if the last sample is outside."""
     outside = np.flatnonzero(np.abs(err) > band)
     if outside.size == 0:
@@ -72,10 +72,10 @@ def step_info(time_s, angle_deg, target_deg: float, initial_deg: float) -> dict:
     out["final_angle_deg"] = float(y[-1])
     out["oscillations"] = count_oscillations(err)
     out["steady_state_error_deg"] = float(np.mean(err[t >= t[-1] - STEADY_WINDOW_S]))
-    out["settling_time_abs_s"] = _settling_time(t, err, SETTLING_ABS_DEG)
+    out["settling_time_abs_s"] = settling_time(t, err, SETTLING_ABS_DEG)
     if step == 0.0:
         return out  # no step: rise, 2% band and overshoot are undefined
-    out["settling_time_s"] = _settling_time(t, err, SETTLING_FRACTION * abs(step))
+    out["settling_time_s"] = settling_time(t, err, SETTLING_FRACTION * abs(step))
     progress = (y - initial_deg) / step  # 0 at the start, 1 on the target, either direction
     lo, hi = _first_reach(progress, RISE_LOW), _first_reach(progress, RISE_HIGH)
     if lo is not None and hi is not None:
