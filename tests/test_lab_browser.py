@@ -1,0 +1,125 @@
+"""The lab in a real browser: Debian's Chromium driven by Playwright.
+
+Checks that the page loads with its controls, that moving the target slider from the keyboard
+reaches the simulation, moves the arm in the browser's scene and changes the angle plot's
+data there. Saves a screenshot (static/screenshot.png when ARMLAB_SCREENSHOT is set).
+Skips without Chromium or Playwright, except under CI, where that is a failure.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+CHROMIUM = os.environ.get("ARMLAB_CHROMIUM", "/usr/bin/chromium")
+FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--no-first-run"]
+REPO = Path(__file__).resolve().parents[1]
+FOREARM = "/arm/body_forearm"
+
+
+def _need(reason: str):
+    if os.environ.get("CI"):
+        pytest.fail(f"{reason} (required when CI is set)")
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        _need("playwright is not installed (pip install playwright)")
+    if not (Path(CHROMIUM).exists() or shutil.which(CHROMIUM)):
+        _need(f"no Chromium at {CHROMIUM} (apt-get install chromium)")
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def lab():
+    from armlab.lab.app import LabApp
+
+    app = LabApp(port=0, controller="epc").start()
+    yield app
+    app.stop()
+
+
+def _until(fn, timeout=20.0, every=0.1):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = fn()
+        if v:
+            return v
+        time.sleep(every)
+    return fn()
+
+
+def _pose(page, node: str):
+    """The orientation (wxyz) the browser holds for a scene node, or None if it has none yet.
+
+    viser 1.1.1 keeps node poses out of the scene-tree store (no re-render per frame), in
+    ``__viserMutable.nodePoseData``; the scene tree only proves the node exists.
+    """
+    return page.evaluate(
+        "(n) => { if (!(n in window.__viserSceneTree.getState())) return null;"
+        " const p = (window.__viserMutable.nodePoseData || {})[n];"
+        " return p && p.wxyz ? Array.from(p.wxyz) : null; }", node)
+
+
+def _plot_target_last(page, uuid: str, series: int):
+    return page.evaluate("([u, i]) => { const p = (window.__viserTestpoints.uplots || {})[u];"
+                         " if (!p) return null; const d = p.chart.data[i];"
+                         " return d && d.length ? d[d.length - 1] : null; }", [uuid, series])
+
+
+def test_target_slider_moves_arm_and_plot(browser, lab, tmp_path):
+    page = browser.new_page(viewport={"width": 1600, "height": 950})
+    page.goto(lab.url)
+    # the controls appear
+    page.get_by_text("Target angle (deg)").first.wait_for(timeout=30_000)
+    for text in ("Play", "Run trial", "Controller", "Elbow angle (deg)"):
+        page.get_by_text(text).first.wait_for(timeout=10_000)
+    assert _until(lambda: _pose(page, FOREARM) is not None), "the arm is not in the browser's scene"
+
+    lab.loop.play()
+    lab.loop.set_speed(4.0)
+    assert lab.loop.wait_for(lambda s: abs(s.snapshot.angle_deg - 75.0) < 10.0, 30)
+
+    angle_uuid = lab.plots.handles["angle"]._impl.uuid
+    labels = [s.get("label") for s in lab.plots.handles["angle"].series]
+    target_series = labels.index("target")
+    assert _until(lambda: _plot_target_last(page, angle_uuid, target_series) == pytest.approx(75.0))
+    pose_before = _pose(page, FOREARM)
+
+    # keyboard on the focused slider, as a user would: Home takes it to its minimum
+    slider = page.locator("xpath=//*[text()='Target angle (deg)']/ancestor::*"
+                          "[.//*[@role='slider']][1]//*[@role='slider']").first
+    slider.focus()
+    slider.press("Home")
+    slider.press("ArrowRight")
+    assert lab.loop.wait_for(lambda s: s.target_deg == pytest.approx(0.1), 10), lab.loop.status().target_deg
+    assert lab.controls.params["target_deg"].value == pytest.approx(0.1)
+
+    # the browser's plot shows the new target; its arm moved
+    assert _until(lambda: _plot_target_last(page, angle_uuid, target_series) == pytest.approx(0.1))
+    assert lab.loop.wait_for(lambda s: s.snapshot.angle_deg < 40.0, 30)
+    assert _until(lambda: max(abs(a - b) for a, b in zip(_pose(page, FOREARM), pose_before)) > 0.05), \
+        "the forearm's pose did not change in the browser"
+
+    # a screenshot, for the README when asked
+    for btn in page.locator("button.mantine-Notification-closeButton").all():
+        try:
+            btn.click(timeout=1000, force=True)
+        except Exception:
+            pass
+    out = REPO / "static" / "screenshot.png" if os.environ.get("ARMLAB_SCREENSHOT") else tmp_path / "lab.png"
+    page.screenshot(path=str(out))
+    assert out.stat().st_size > 10_000
+    page.close()
