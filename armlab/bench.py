@@ -143,7 +143,77 @@ def _full_loop(sim: ArmSim, name: str, values: dict[str, float]):
     return run
 
 
+def measure_batch(sizes: list[int], arm_steps: int = 100000, rounds: int = 5) -> dict:
+    """Per-arm µs per step of the batch engine for each size, beside the native floor.
+
+    Each block runs ``arm_steps`` arm-steps in all (e.g. 390 steps of 256 arms), interleaved
+    with a block of the native single-arm step.
+    """
+    import numpy as np
+
+    from .batch import BatchSim
+
+    values = P.resolve({"target_deg": HOLD_DEG, "initial_deg": HOLD_DEG})
+    native = native_muscle_model(values)
+    ndata = mujoco.MjData(native)
+    u_ext = values["antagonist_activation"]
+    u_nat = _native_hold_ctrl(native, u_ext)
+    hold = _armlab_hold_excitation(ArmSim(values), u_ext)
+
+    def run_native(n: int) -> None:
+        mujoco.mj_resetData(native, ndata)
+        ndata.qpos[0] = math.radians(HOLD_DEG)
+        ndata.ctrl[:] = (u_nat, u_ext)
+        ndata.act[:] = (u_nat, u_ext)
+        for _ in range(n):
+            mujoco.mj_step(native, ndata)
+
+    batches = {n: BatchSim([values] * n) for n in sizes}
+    u = {n: np.tile(hold, (n, 1)) for n in sizes}
+
+    def run_batch(n: int):
+        sim = batches[n]
+
+        def run(arm_steps_: int) -> None:
+            sim.reset(np.full(n, HOLD_DEG), u[n])
+            for _ in range(max(1, arm_steps_ // n)):
+                sim.step(u[n])
+
+        return run
+
+    loops = {"native": run_native, **{n: run_batch(n) for n in sizes}}
+    samples = {k: [] for k in loops}
+    for fn in loops.values():
+        fn(min(arm_steps, 5000))
+    for _ in range(rounds):
+        for k, fn in loops.items():
+            per = arm_steps if k == "native" else max(1, arm_steps // k) * k
+            samples[k].append(_time_block(fn, per) if k == "native" else _time_arm_block(fn, arm_steps, per))
+    nat = statistics.median(samples["native"])
+    return {
+        "native_us": round(nat, 3),
+        "batch": {str(n): {"per_arm_us": round(statistics.median(samples[n]), 3),
+                           "ratio": round(statistics.median(samples[n]) / nat, 3)} for n in sizes},
+        "rounds": rounds,
+    }
+
+
+def _time_arm_block(fn, arm_steps: int, per: int) -> float:
+    t0 = time.perf_counter()
+    fn(arm_steps)
+    return (time.perf_counter() - t0) / per * 1e6
+
+
 def run_bench(args) -> int:
+    if getattr(args, "batch", None):
+        result = measure_batch(args.batch, rounds=args.rounds)
+        if args.json:
+            print(json.dumps(result))
+            return 0
+        print(f"native MuJoCo <muscle> step (one arm): {result['native_us']:8.2f} us/step")
+        for n, r in result["batch"].items():
+            print(f"batch of {n:>4} arms: {r['per_arm_us']:8.2f} us per arm-step  ({r['ratio']:.2f}x native, target <= 1.5 at 256)")
+        return 0
     result = measure(steps=args.steps, rounds=args.rounds)
     if getattr(args, "lab", False):
         from .lab.bench import lab_bench

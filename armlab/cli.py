@@ -112,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--rounds", type=int, default=7, help="interleaved rounds")
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--lab", action="store_true", help="also measure the browser lab (one client)")
+    bench.add_argument("--batch", type=int, action="append", metavar="N",
+                       help="per-arm cost of the batch engine for N arms (repeatable)")
     bench.set_defaults(func=cmd_bench)
 
     for register in _extensions():

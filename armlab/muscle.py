@@ -1,5 +1,10 @@
 """Thelen 2003 musculotendon model, as OpenSim's ``Thelen2003Muscle`` implements it.
 
+The fiber-length ODE is stiff at low activation (the force-velocity curve is steep when a·fL
+is small): explicit Euler at 1 ms chatters for an antagonist near a = 0.01 that is being
+stretched. ``evaluate`` therefore also returns ∂v/∂lM, and the simulation advances lM by
+linearly implicit Euler, lM += dt·v/(1 − dt·∂v/∂lM) (for ∂v/∂lM < 0).
+
 Every curve is a pure function of normalized quantities (lengths in optimal fiber lengths L0,
 strains dimensionless, forces in max isometric force F0, velocities in Vmax·L0). Scalar math
 with :mod:`math` on purpose: two muscles per step, where numpy's per-call overhead would
@@ -28,6 +33,9 @@ MIN_FIBER_FRACTION_UNPENNATED = 0.01  # minimum fiber length / L0 when alpha0 = 
 
 _E_KTOE = math.exp(TENDON_K_TOE)
 _E_KPE_M1 = math.exp(PE_SHAPE_KPE) - 1.0
+_INV_AF = 1.0 / FV_AF
+_FV_ECC = (2.0 + 2.0 / FV_AF) / (FV_FLEN - 1.0)  # slope factor of b on the eccentric side
+_FV_UPPER = FV_LINEAR_THRESHOLD * FV_FLEN  # × a·fL: where the eccentric extrapolation starts
 
 
 # --- Curves -------------------------------------------------------------------------------------
@@ -77,15 +85,25 @@ def fiber_velocity_norm(activation: float, f_l: float, f_active: float) -> float
     ``f_active`` = a·fL·fV is the normalized active fiber force the tendon demands. Outside
     0 < F < 0.95·a·fL·Flen the curve is extended linearly from its last valid point.
     """
+    return fiber_velocity_slopes(activation, f_l, f_active)[0]
+
+
+def fiber_velocity_slopes(activation: float, f_l: float, f_active: float) -> tuple[float, float, float]:
+    """(ṽ, ∂ṽ/∂F, ∂ṽ/∂(a·fL)) of :func:`fiber_velocity_norm`."""
     afl = activation * f_l
     scale = 0.25 + 0.75 * activation
     upper = FV_LINEAR_THRESHOLD * FV_FLEN * afl
     if 0.0 < f_active < upper:
+        d = f_active - afl
         if f_active <= afl:
             b = afl + f_active / FV_AF
+            db_df, db_dafl = 1.0 / FV_AF, 1.0
         else:
-            b = (2.0 + 2.0 / FV_AF) * (afl * FV_FLEN - f_active) / (FV_FLEN - 1.0)
-        return scale * (f_active - afl) / b
+            k = (2.0 + 2.0 / FV_AF) / (FV_FLEN - 1.0)
+            b = k * (afl * FV_FLEN - f_active)
+            db_df, db_dafl = -k, k * FV_FLEN
+        v = scale * d / b
+        return v, scale / b - v / b * db_df, -scale / b - v / b * db_dafl
     if f_active <= 0.0:
         f0, b, db = 0.0, afl, 1.0 / FV_AF
     else:
@@ -94,7 +112,8 @@ def fiber_velocity_norm(activation: float, f_l: float, f_active: float) -> float
         db = -(2.0 + 2.0 / FV_AF) / (FV_FLEN - 1.0)
     v0 = scale * (f0 - afl) / b
     slope = scale / b - scale * (f0 - afl) / (b * b) * db
-    return v0 + slope * (f_active - f0)
+    # on both extrapolated lines v0 and slope·f0 do not depend on a·fL, and slope ∝ 1/(a·fL)
+    return v0 + slope * (f_active - f0), slope, -slope * f_active / afl
 
 
 def activation_rate(excitation: float, activation: float, tau_act: float, tau_deact: float) -> float:
@@ -141,33 +160,79 @@ class MuscleModel:
         self.klin = tendon_linear_stiffness(self.strain0)
         self.tau_act = p.tau_act_s
         self.tau_deact = p.tau_deact_s
+        # constants of the hot path, folded once
+        self._inv_ls, self._inv_l0 = 1.0 / self.ls, 1.0 / self.l0
+        self._toe_rate = TENDON_K_TOE / self.toe
+        self._toe_scale = TENDON_F_TOE / (_E_KTOE - 1.0)
+        self._klin_off = TENDON_F_TOE - self.klin * self.toe
+        self._h2 = self.thickness * self.thickness
 
-    def evaluate(self, a: float, lm: float, lmt: float) -> tuple[float, float, float, float]:
+    def evaluate(self, a: float, lm: float, lmt: float) -> tuple[float, float, float, float, float]:
         """Equilibrium-tendon state at (activation, fiber length m, MTU length m).
 
-        Returns (tendon force N, fiber velocity m/s, pennation rad, tendon length m). Inlined
-        copies of the curves above, because this runs twice per 1 ms step; tests hold it to them.
+        Returns (tendon force N, fiber velocity m/s, pennation rad, tendon length m,
+        ∂(fiber velocity)/∂(fiber length) 1/s at fixed a and lmt). Inlined copies of the curves
+        above, because this runs twice per 1 ms step; tests hold it to them.
         """
         h = self.thickness
         if h > 0.0:
             s = h / lm
-            alpha = MAX_PENNATION if s >= 0.99498743710662 else math.asin(s)
+            capped = s >= 0.99498743710662  # sin(MAX_PENNATION)
+            alpha = MAX_PENNATION if capped else math.asin(s)
             cos_a = math.cos(alpha)
         else:
-            alpha, cos_a = 0.0, 1.0
+            alpha, cos_a, capped = 0.0, 1.0, True
         lt = lmt - lm * cos_a
-        strain = lt / self.ls - 1.0
+        strain = lt * self._inv_ls - 1.0
         if strain <= 0.0:
-            ft = 0.0
+            ft = dft = 0.0
         elif strain <= self.toe:
-            ft = TENDON_F_TOE * (math.exp(TENDON_K_TOE * strain / self.toe) - 1.0) / (_E_KTOE - 1.0)
+            e = math.exp(self._toe_rate * strain)
+            ft = self._toe_scale * (e - 1.0)
+            dft = self._toe_scale * self._toe_rate * e
         else:
-            ft = self.klin * (strain - self.toe) + TENDON_F_TOE
-        ln = lm / self.l0
-        fl = math.exp(-((ln - 1.0) ** 2) / FL_SHAPE_GAMMA)
-        fpe = (math.exp(PE_SHAPE_KPE * (ln - 1.0) / PE_STRAIN_AT_F0) - 1.0) / _E_KPE_M1 if ln > 1.0 else 0.0
-        v_norm = fiber_velocity_norm(a, fl, ft / cos_a - fpe)
-        return ft * self.f0, v_norm * self.vmax_ms, alpha, lt
+            ft = self.klin * strain + self._klin_off
+            dft = self.klin
+        inv_l0 = self._inv_l0
+        ln = lm * inv_l0
+        x = ln - 1.0
+        fl = math.exp(-x * x / FL_SHAPE_GAMMA)
+        if x > 0.0:
+            e = math.exp(PE_SHAPE_KPE / PE_STRAIN_AT_F0 * x)
+            fpe, dfpe = (e - 1.0) / _E_KPE_M1, PE_SHAPE_KPE / PE_STRAIN_AT_F0 / _E_KPE_M1 * e
+        else:
+            fpe = dfpe = 0.0
+        f = ft / cos_a - fpe
+        # force-velocity: fiber_velocity_slopes, inlined
+        afl = a * fl
+        scale = 0.25 + 0.75 * a
+        upper = _FV_UPPER * afl
+        if 0.0 < f < upper:
+            if f <= afl:
+                b = afl + f * _INV_AF
+                db_df, db_dafl = _INV_AF, 1.0
+            else:
+                b = _FV_ECC * (afl * FV_FLEN - f)
+                db_df, db_dafl = -_FV_ECC, _FV_ECC * FV_FLEN
+            v = scale * (f - afl) / b
+            dv_df = (scale - v * db_df) / b
+            dv_dafl = (-scale - v * db_dafl) / b
+        else:
+            if f <= 0.0:
+                f0, b, db = 0.0, afl, _INV_AF
+            else:
+                f0, b, db = upper, _FV_ECC * (afl * FV_FLEN - upper), -_FV_ECC
+            dv_df = scale / b - scale * (f0 - afl) / (b * b) * db
+            v = scale * (f0 - afl) / b + dv_df * (f - f0)
+            dv_dafl = -dv_df * f / afl
+        # ∂F/∂lM of the demanded active force, through the tendon, the pennation and fPE
+        df = -dft * self._inv_ls / (cos_a * cos_a) - dfpe * inv_l0
+        if not capped:
+            w = lm * cos_a  # = sqrt(lM² − h²); d(lM cos α)/dlM = 1/cos α, d(1/cos α)/dlM = −h²/w³
+            df -= ft * self._h2 / (w * w * w)
+        dfl = -2.0 / FL_SHAPE_GAMMA * x * fl * inv_l0
+        vmax = self.vmax_ms
+        return ft * self.f0, v * vmax, alpha, lt, (dv_df * df + dv_dafl * a * dfl) * vmax
 
     def activation_rate(self, u: float, a: float) -> float:
         return activation_rate(u, a, self.tau_act, self.tau_deact)

@@ -1,6 +1,7 @@
 """One arm: the MuJoCo skeleton driven by two Thelen muscles, stepped at the model's timestep.
 
-Step order (explicit Euler for the muscle states, MuJoCo's own integrator for the skeleton):
+Step order (Euler for activation, linearly implicit Euler for fiber length, MuJoCo's own
+integrator for the skeleton):
 the tendon forces computed at the current state drive ``mj_step2``; then activation and fiber
 length advance with the derivatives of that same state; ``mj_step1`` brings the kinematics to
 the new state, where the muscles are evaluated once and cached — for the snapshot and for the
@@ -16,7 +17,7 @@ from pathlib import Path
 import mujoco
 
 from . import params as P
-from .muscle import MIN_ACTIVATION
+from .muscle import MIN_ACTIVATION, activation_rate
 from .plant import MUSCLES, apply_plant_params, load_model, muscle_models
 
 # An angle this far past the joint's range means the soft limit gave way, not contact.
@@ -87,6 +88,8 @@ class ArmSim:
         self.model, self.index = load_model(model_path)
         self.data = mujoco.MjData(self.model)
         self.dt = float(self.model.opt.timestep)
+        # views into MjData stay valid for its lifetime; fetching them per step costs more
+        self._ctrl, self._qpos, self._ten = self.data.ctrl, self.data.qpos, self.data.ten_length
         self.diverged = False
         self.message = ""
         self.configure(values or P.defaults())
@@ -142,43 +145,49 @@ class ArmSim:
         u_e = 0.0 if u_extensor < 0.0 else 1.0 if u_extensor > 1.0 else u_extensor
         if u_f != u_f or u_e != u_e:  # NaN from a controller
             return self._diverge("a controller returned a non-finite excitation")
+        # Hot path: views and constants held in locals; attribute lookups on MjData build views.
         model, data, dt = self.model, self.data, self.dt
         ef, ee = self._eval_f, self._eval_e
         t_before = data.time
-        ctrl = data.ctrl
+        ctrl = self._ctrl
         ctrl[self._act_ids[0]] = ef[0]
         ctrl[self._act_ids[1]] = ee[0]
         mujoco.mj_step2(model, data)
         mf, me = self.muscles
         act, lm = self.act, self.lm
-        af = act[0] + dt * mf.activation_rate(u_f, act[0])
-        ae = act[1] + dt * me.activation_rate(u_e, act[1])
-        act[0] = MIN_ACTIVATION if af < MIN_ACTIVATION else 1.0 if af > 1.0 else af
-        act[1] = MIN_ACTIVATION if ae < MIN_ACTIVATION else 1.0 if ae > 1.0 else ae
-        lf = lm[0] + dt * ef[1]
-        le = lm[1] + dt * ee[1]
-        lm[0] = lf if lf > mf.min_fiber_length else mf.min_fiber_length
-        lm[1] = le if le > me.min_fiber_length else me.min_fiber_length
+        af = act[0] + dt * activation_rate(u_f, act[0], mf.tau_act, mf.tau_deact)
+        ae = act[1] + dt * activation_rate(u_e, act[1], me.tau_act, me.tau_deact)
+        af = MIN_ACTIVATION if af < MIN_ACTIVATION else 1.0 if af > 1.0 else af
+        ae = MIN_ACTIVATION if ae < MIN_ACTIVATION else 1.0 if ae > 1.0 else ae
+        # linearly implicit Euler on the stiff fiber ODE (see armlab.muscle); explicit where
+        # ∂v/∂lM ≥ 0, which is the slow, physically unstable direction
+        jf, je = ef[4], ee[4]
+        lf = lm[0] + dt * ef[1] / (1.0 - dt * jf if jf < 0.0 else 1.0)
+        le = lm[1] + dt * ee[1] / (1.0 - dt * je if je < 0.0 else 1.0)
+        lf = lf if lf > mf.min_fiber_length else mf.min_fiber_length
+        le = le if le > me.min_fiber_length else me.min_fiber_length
+        act[0], act[1], lm[0], lm[1] = af, ae, lf, le
         self.u[0] = u_f
         self.u[1] = u_e
         mujoco.mj_step1(model, data)
         if data.time <= t_before:  # MuJoCo resets the data, silently but for a warning, on a bad state
             return self._diverge(f"MuJoCo found a non-finite or huge state at t={t_before:.3f} s and reset it")
+        ten = self._ten
         try:
-            self._evaluate()
+            ef = self._eval_f = mf.evaluate(af, lf, float(ten[self._tendon_ids[0]]))
+            ee = self._eval_e = me.evaluate(ae, le, float(ten[self._tendon_ids[1]]))
         except (OverflowError, ValueError, ZeroDivisionError) as exc:
             return self._diverge(f"muscle model failed: {exc}")
-        q = data.qpos[self.index.qpos]
+        check = lf + le + ef[0] + ee[0] + ef[1] + ee[1]
+        if check - check != 0.0:  # NaN or infinity somewhere in the muscle state
+            return self._diverge(f"non-finite muscle state at t={data.time:.3f} s")
+        q = self._qpos[self.index.qpos]
         lo, hi = self.index.range_rad
-        if not (math.isfinite(q) and math.isfinite(data.qvel[self.index.dof])):
-            return self._diverge(f"non-finite joint state at t={data.time:.3f} s")
         if q < lo - RANGE_MARGIN_RAD or q > hi + RANGE_MARGIN_RAD:
             return self._diverge(
                 f"elbow at {math.degrees(q):.1f} deg left its range "
                 f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] at t={data.time:.3f} s"
             )
-        if not (math.isfinite(lf) and math.isfinite(le) and math.isfinite(ef[0]) and math.isfinite(ee[0])):
-            return self._diverge(f"non-finite muscle state at t={data.time:.3f} s")
         return True
 
     def _diverge(self, message: str) -> bool:

@@ -8,7 +8,10 @@
      run time. -->
 <mujoco model="armlab_elbow">
   <compiler angle="degree"/>
-  <option timestep="0.001" gravity="0 0 -9.80665"/>
+  <!-- no geom collides (contype 0), so skip collision detection altogether -->
+  <option timestep="0.001" gravity="0 0 -9.80665">
+    <flag contact="disable"/>
+  </option>
   <visual>
     <global offwidth="1280" offheight="720"/>
   </visual>

@@ -70,7 +70,7 @@ def test_max_shortening_speed(a):
     assert M.fiber_velocity_norm(a, 1.0, 0.0) == pytest.approx(-(0.25 + 0.75 * a), rel=1e-12)
     m = M.MuscleModel(M.MuscleParams(900.0, 0.1, 0.05, 0.0, max_contraction_velocity=8.0))
     # A fiber whose tendon is slack produces no force: it shortens at the maximum speed.
-    _, v, _, _ = m.evaluate(a, 0.1, 0.1 + 0.04)
+    _, v, _, _, _ = m.evaluate(a, 0.1, 0.1 + 0.04)
     assert v == pytest.approx(-(0.25 + 0.75 * a) * 8.0 * 0.1, rel=1e-9)
 
 
@@ -122,6 +122,18 @@ def _muscles():
     yield M.MuscleModel(M.MuscleParams(798.52, 0.134, 0.143, math.degrees(0.2094)))
 
 
+def _near_a_kink(m, a, lm, lmt, h):
+    """True where a finite difference over ±h would straddle a branch of the curves."""
+    def branch(x):
+        alpha = M.pennation_angle(x, m.thickness)
+        strain = (lmt - x * math.cos(alpha)) / m.ls - 1.0
+        f = M.tendon_force_length(strain, m.strain0) / math.cos(alpha) - M.passive_force_length(x / m.l0)
+        afl = a * M.active_force_length(x / m.l0)
+        return (strain <= 0, strain <= m.toe, x / m.l0 > 1, f <= 0, f <= afl,
+                f < M.FV_LINEAR_THRESHOLD * M.FV_FLEN * afl, alpha >= M.MAX_PENNATION)
+    return branch(lm - 2 * h) != branch(lm + 2 * h)
+
+
 @pytest.mark.parametrize("m", list(_muscles()), ids=["flexor", "extensor"])
 def test_evaluate_agrees_with_the_named_curves(m):
     rng = np.random.default_rng(3)
@@ -129,7 +141,7 @@ def test_evaluate_agrees_with_the_named_curves(m):
         a = rng.uniform(0.01, 1.0)
         lm = m.l0 * rng.uniform(0.5, 1.6)
         lmt = lm + m.ls * rng.uniform(0.95, 1.06)
-        ft_n, v, alpha, lt = m.evaluate(a, lm, lmt)
+        ft_n, v, alpha, lt, dv_dlm = m.evaluate(a, lm, lmt)
         alpha_ref = M.pennation_angle(lm, m.thickness)
         lt_ref = lmt - lm * math.cos(alpha_ref)
         ft_ref = M.tendon_force_length(lt_ref / m.ls - 1.0, m.strain0)
@@ -139,6 +151,10 @@ def test_evaluate_agrees_with_the_named_curves(m):
         assert (alpha, lt) == pytest.approx((alpha_ref, lt_ref), rel=1e-12, abs=1e-15)
         assert ft_n == pytest.approx(ft_ref * m.f0, rel=1e-12, abs=1e-12)
         assert v == pytest.approx(v_ref, rel=1e-12, abs=1e-15)
+        h = lm * 1e-7  # the fiber-velocity slope the implicit step uses, against a difference
+        fd = (m.evaluate(a, lm + h, lmt)[1] - m.evaluate(a, lm - h, lmt)[1]) / (2 * h)
+        if not _near_a_kink(m, a, lm, lmt, h):
+            assert dv_dlm == pytest.approx(fd, rel=1e-4, abs=1e-6 * m.vmax_ms / m.l0)
 
 
 @pytest.mark.parametrize("m", list(_muscles()), ids=["flexor", "extensor"])
@@ -147,7 +163,7 @@ def test_static_fiber_length_is_at_rest(m):
         for stretch in np.linspace(0.97, 1.3, 7):
             lmt = m.ls + stretch * m.l0
             lm = m.static_fiber_length(a, lmt)
-            _, v, _, _ = m.evaluate(a, lm, lmt)
+            _, v, _, _, _ = m.evaluate(a, lm, lmt)
             assert abs(v) < 1e-9 * m.vmax_ms
             assert m.static_residual(a, lm, lmt) == pytest.approx(0.0, abs=1e-9)
 

@@ -23,7 +23,7 @@ def _static_net_torque(values, angle_deg, activations):
 @pytest.mark.parametrize("u", [(0.2, 0.1), (0.3, 0.05), (0.15, 0.15), (0.25, 0.2), (0.4, 0.3)])
 def test_fixed_excitations_come_to_rest_where_static_torques_balance(u):
     values = P.resolve({"constant.flexor": u[0], "constant.extensor": u[1], "initial_deg": 30})
-    trial = run_trial(values, "constant", 8.0, record_every=10)
+    trial = run_trial(values, "constant", 16.0, record_every=50)
     assert not trial.diverged
     q = trial.final_angle_deg
     assert 1.0 < q < 129.0, "came to rest on a joint limit: pick excitations that balance inside"
@@ -116,3 +116,16 @@ def test_reset_starts_from_rest_in_equilibrium():
     assert snap.angle_deg == pytest.approx(75)
     assert snap.velocity == 0.0
     assert max(abs(v) for v in snap.fiber_velocity) < 1e-9
+
+
+@pytest.mark.parametrize("u_flexor", [0.4, 0.6, 1.0])
+def test_stretched_antagonist_at_minimum_activation_does_not_chatter(u_flexor):
+    """At a ≈ 0.01 the fiber ODE is stiff; explicit Euler made the force flip every step here
+    (and braked the arm at 47° instead of letting it reach the limit)."""
+    values = P.resolve({"constant.flexor": u_flexor, "constant.extensor": 0.01, "initial_deg": 10})
+    trial = run_trial(values, "constant", 1.0)
+    force = trial.column("tendon_force.extensor")
+    d = np.diff(force)
+    reversals = int(np.sum(np.sign(d[1:]) != np.sign(d[:-1])))
+    assert reversals < 0.01 * len(d)
+    assert trial.final_angle_deg > 120.0  # nothing holds the arm back from full flexion
