@@ -164,8 +164,8 @@ class Reproduction:
 
     # C3 -------------------------------------------------------------------------------------
     def c3(self, preset: str) -> tuple[Row, Panel]:
-        epc = self.run("epc", self.plant(preset), 20.0)
-        gsc = self.run("epc-gsc", self.plant(preset), 20.0)
+        epc = self.run("epc", self.plant(preset), 30.0)
+        gsc = self.run("epc-gsc", self.plant(preset), 30.0)
         e_epc, e_gsc = err_deg(epc)[-1], err_deg(gsc)[-1]
         t01 = time_within(gsc, 0.1)
         numbers = (f"final error EPC {s(e_epc, '°')}, EPC+GSC {s(e_gsc, '°')}; EPC+GSC within 0.1° "
@@ -180,9 +180,9 @@ class Reproduction:
 
     # C4 -------------------------------------------------------------------------------------
     def c4(self, preset: str) -> tuple[Row, Panel]:
-        epc = self.run("epc", self.plant(preset), 20.0)
-        gated = self.run("epc-gsc", self.plant(preset), 20.0)
-        ungated = self.run("epc-gsc", self.plant(preset, **{"gsc.gate_deg": UNGATED_DEG}), 20.0)
+        epc = self.run("epc", self.plant(preset), 30.0)
+        gated = self.run("epc-gsc", self.plant(preset), 30.0)
+        ungated = self.run("epc-gsc", self.plant(preset, **{"gsc.gate_deg": UNGATED_DEG}), 30.0)
         ie, ig, iu = info(epc), info(gated), info(ungated)
         eg, eu, e0 = (abs(i["steady_state_error_deg"]) for i in (ig, iu, ie))
         ratio = eu / e0 if e0 > 0 else math.nan

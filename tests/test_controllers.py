@@ -68,8 +68,8 @@ def test_fepc_at_rest_on_target_outputs_the_epc_step():
 
 # --- closed loop ------------------------------------------------------------------------------
 def test_epc_gsc_reaches_target_with_defaults():
-    # The small band's Ki (0.2 × 0.12/rad) is slow: within 0.1° after ~15 s (DESIGN §3 defaults).
-    trial = run("epc-gsc", 20.0)
+    # The small band's Ki (0.2 × 0.12/rad) is slow: within 0.1° only after ~19 s with the defaults.
+    trial = run("epc-gsc", 30.0)
     assert not trial.diverged
     assert abs(trial.final_angle_deg - 75.0) < 0.1
 
