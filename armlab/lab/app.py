@@ -1,7 +1,7 @@
 """The lab server: a viser page showing the arm (centre), plots (left) and controls (right).
 
 :class:`LabApp` wires a :class:`LabLoop` to the scene, plots and controls. A pump thread reads
-the loop's published status and redraws: the scene at 30 Hz, plots at 15 Hz, text at 5 Hz.
+the loop's published status and redraws: the scene at 40 Hz, plots at 13 Hz, text at 5 Hz.
 It never touches the simulation — only snapshots and the run record.
 """
 
@@ -20,9 +20,9 @@ from .loop import LabLoop
 from .plots import LivePlots
 from .scene import MujocoScene
 
-SCENE_HZ = 30.0
-PLOT_EVERY = 2  # scene frames per plot update (15 Hz)
-TEXT_EVERY = 6  # scene frames per status/metrics text update (5 Hz)
+SCENE_HZ = 40.0  # aim above the 30 Hz promise: a busy machine delays some frames
+PLOT_EVERY = 3  # scene frames per plot update (13 Hz)
+TEXT_EVERY = 8  # scene frames per status/metrics text update (5 Hz)
 LIVE_WINDOW_S = 10.0  # rolling plot window while the arm runs live
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 
