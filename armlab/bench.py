@@ -54,6 +54,25 @@ def _native_hold_ctrl(model: mujoco.MjModel, u_ext: float) -> float:
     return 0.5 * (lo + hi)
 
 
+def native_runner(values: dict[str, float]):
+    """A function running n native-muscle steps from the held pose (the physical floor)."""
+    native = native_muscle_model(values)
+    data = mujoco.MjData(native)
+    u_ext = values["antagonist_activation"]
+    u_nat = _native_hold_ctrl(native, u_ext)
+
+    def run(n: int) -> None:
+        mujoco.mj_resetData(native, data)
+        data.qpos[0] = math.radians(HOLD_DEG)
+        data.ctrl[:] = (u_nat, u_ext)
+        data.act[:] = (u_nat, u_ext)
+        step = mujoco.mj_step
+        for _ in range(n):
+            step(native, data)
+
+    return run
+
+
 def _time_block(fn, steps: int) -> float:
     t0 = time.perf_counter()
     fn(steps)
@@ -63,20 +82,8 @@ def _time_block(fn, steps: int) -> float:
 def measure(steps: int = 20000, rounds: int = 7, controllers: bool = True) -> dict:
     """Median µs per step of: native muscle, armlab step, and armlab + each controller."""
     values = P.resolve({"target_deg": HOLD_DEG, "initial_deg": HOLD_DEG})
-    native = native_muscle_model(values)
-    ndata = mujoco.MjData(native)
     u_ext = values["antagonist_activation"]
-    u_nat = _native_hold_ctrl(native, u_ext)
-
-    def run_native(n: int) -> None:
-        mujoco.mj_resetData(native, ndata)
-        ndata.qpos[0] = math.radians(HOLD_DEG)
-        ndata.ctrl[:] = (u_nat, u_ext)
-        ndata.act[:] = (u_nat, u_ext)
-        step = mujoco.mj_step
-        for _ in range(n):
-            step(native, ndata)
-
+    run_native = native_runner(values)
     sim = ArmSim(values)
     hold = _armlab_hold_excitation(sim, u_ext)
 
@@ -154,19 +161,8 @@ def measure_batch(sizes: list[int], arm_steps: int = 100000, rounds: int = 5) ->
     from .batch import BatchSim
 
     values = P.resolve({"target_deg": HOLD_DEG, "initial_deg": HOLD_DEG})
-    native = native_muscle_model(values)
-    ndata = mujoco.MjData(native)
-    u_ext = values["antagonist_activation"]
-    u_nat = _native_hold_ctrl(native, u_ext)
-    hold = _armlab_hold_excitation(ArmSim(values), u_ext)
-
-    def run_native(n: int) -> None:
-        mujoco.mj_resetData(native, ndata)
-        ndata.qpos[0] = math.radians(HOLD_DEG)
-        ndata.ctrl[:] = (u_nat, u_ext)
-        ndata.act[:] = (u_nat, u_ext)
-        for _ in range(n):
-            mujoco.mj_step(native, ndata)
+    run_native = native_runner(values)
+    hold = _armlab_hold_excitation(ArmSim(values), values["antagonist_activation"])
 
     batches = {n: BatchSim([values] * n) for n in sizes}
     u = {n: np.tile(hold, (n, 1)) for n in sizes}
