@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import params as P
-from .metrics import settling_time, step_info
+from .metrics import settling_time, trial_metrics as info
 from .presets import PRESETS, preset_values
 from .solution_space import force_sheet, write_sheet_csv
 from .trial import Trial, run_trial
@@ -54,13 +54,6 @@ class Panel:
 # --- small measurements ------------------------------------------------------------------------
 def err_deg(tr: Trial) -> np.ndarray:
     return tr.values["target_deg"] - tr.angle_deg
-
-
-def info(tr: Trial) -> dict:
-    out = step_info(tr.time, tr.angle_deg, tr.values["target_deg"], tr.values["initial_deg"])
-    if tr.diverged:
-        out["settling_time_s"] = out["settling_time_abs_s"] = None
-    return out
 
 
 def time_within(tr: Trial, band_deg: float) -> float | None:
