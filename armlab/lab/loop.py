@@ -14,6 +14,7 @@ import queue
 import threading
 import time
 import traceback
+from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -68,6 +69,8 @@ class LabStatus:
     program: TargetProgram
     pulse_active: bool
     achieved_speed: float  # simulated s per wall s over the last second of play
+    lag_s: float  # simulated seconds the loop is behind its schedule now (caught up next ticks)
+    dropped_s: float  # simulated seconds skipped since start because the CPU could not keep up
     steps: int  # physics steps since the server started
     setting: int  # increases when a whole setting is replaced (preset, upload): resync controls
     version: int  # increases whenever anything above changes
@@ -116,7 +119,8 @@ class LabLoop:
         self._values = P.resolve(values or {})
         self.sim = ArmSim(plant_values(self._values), model_path)  # touched only by the loop thread once started
         self.dt = self.sim.dt
-        self._commands: queue.Queue[Callable[[], None]] = queue.Queue()
+        self._commands: queue.Queue[tuple[float, Callable[[], None]]] = queue.Queue()
+        self.latencies_ms: deque[float] = deque(maxlen=200)  # queue → applied, last commands
         self._events: queue.Queue[LabEvent] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -131,6 +135,7 @@ class LabLoop:
         self._steps = 0
         self._version = 0
         self._setting = 0
+        self._dropped = 0.0
         self._achieved = math.nan
         self._pace = _Pace()
         self.record = RunRecord(Snapshot.columns() + [TARGET_COLUMN])
@@ -150,7 +155,7 @@ class LabLoop:
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the loop thread and wait for it; safe to call twice."""
         self._stop.set()
-        self._commands.put(lambda: None)  # wake a paused loop
+        self._send(lambda: None)  # wake a paused loop
         if self._thread is not None:
             self._thread.join(timeout)
 
@@ -159,10 +164,13 @@ class LabLoop:
         return self._thread is not None and self._thread.is_alive()
 
     # --- commands (any thread) -------------------------------------------------------------------
+    def _send(self, command: Callable[[], None]) -> None:
+        self._commands.put((time.perf_counter(), command))
+
     def set_param(self, name: str, value: object) -> float:
         """Queue one parameter change; raises ParamError at once if it is not valid."""
         v = P.check_value(name, value)
-        self._commands.put(lambda: self._apply_values({name: v}))
+        self._send(lambda: self._apply_values({name: v}))
         return v
 
     def set_params(self, values: dict[str, object], controller: str | None = None,
@@ -181,33 +189,33 @@ class LabLoop:
             if reset:
                 self._reset_run()
 
-        self._commands.put(apply)
+        self._send(apply)
 
     def set_controller(self, name: str) -> None:
         """Queue a switch of controller; the run restarts from the initial angle."""
         if name not in CONTROLLERS:
             raise P.ParamError(f"unknown controller '{name}'; choose from {', '.join(CONTROLLERS)}")
-        self._commands.put(lambda: (self._use_controller(name), self._reset_run()))
+        self._send(lambda: (self._use_controller(name), self._reset_run()))
 
     def play(self) -> None:
-        self._commands.put(self._play)
+        self._send(self._play)
 
     def pause(self) -> None:
-        self._commands.put(lambda: self._set_playing(False))
+        self._send(lambda: self._set_playing(False))
 
     def step(self, n: int = 1) -> None:
         """Queue ``n`` physics steps taken at once (pauses first)."""
-        self._commands.put(lambda: (self._set_playing(False), self._advance(int(n))))
+        self._send(lambda: (self._set_playing(False), self._advance(int(n))))
 
     def reset(self) -> None:
-        self._commands.put(self._reset_run)
+        self._send(self._reset_run)
 
     def set_speed(self, speed: float) -> None:
         lo, hi = SPEED_RANGE
         s = float(speed)
         if not (lo <= s <= hi):
             raise P.ParamError(f"speed {speed} is outside [{lo:g}, {hi:g}] × real time")
-        self._commands.put(lambda: self._set_speed(s))
+        self._send(lambda: self._set_speed(s))
 
     def run_trial(self, duration_s: float) -> None:
         """Queue a whole trial from the initial angle, simulated as fast as the CPU allows."""
@@ -216,14 +224,14 @@ class LabLoop:
         if not (lo <= d <= hi):
             raise P.ParamError(f"trial length {duration_s} s is outside [{lo:g}, {hi:g}] s")
         self._trial_running = True  # visible at once, so the UI can say "running…"
-        self._commands.put(lambda: self._trial(d))
+        self._send(lambda: self._trial(d))
 
     def pulse(self, torque_nm: float, duration_s: float) -> None:
         """Queue a torque pulse on the elbow (flexing positive), e.g. a push on the hand."""
         tlo, thi, dlo, dhi = PULSE_RANGE
         if not (tlo <= torque_nm <= thi and dlo <= duration_s <= dhi):
             raise P.ParamError(f"pulse must be within [{tlo:g}, {thi:g}] N·m for [{dlo:g}, {dhi:g}] s")
-        self._commands.put(lambda: self._start_pulse(float(torque_nm), float(duration_s)))
+        self._send(lambda: self._start_pulse(float(torque_nm), float(duration_s)))
 
     def set_program(self, kind: str, other_deg: float = 30.0, period_s: float = 4.0) -> None:
         try:
@@ -231,13 +239,13 @@ class LabLoop:
         except ValueError as exc:
             raise P.ParamError(str(exc)) from None
         P.check_value("target_deg", other_deg)
-        self._commands.put(lambda: self._set_program(program))
+        self._send(lambda: self._set_program(program))
 
     def keep_baseline(self) -> None:
-        self._commands.put(self._keep_baseline)
+        self._send(self._keep_baseline)
 
     def clear_baseline(self) -> None:
-        self._commands.put(self._clear_baseline)
+        self._send(self._clear_baseline)
 
     # --- reading (any thread) --------------------------------------------------------------------
     def status(self) -> LabStatus:
@@ -293,7 +301,7 @@ class LabLoop:
     def flush(self, timeout: float = 5.0) -> bool:
         """Wait until every command queued so far has been applied."""
         done = threading.Event()
-        self._commands.put(done.set)
+        self._send(done.set)
         return done.wait(timeout)
 
     # --- the loop thread -------------------------------------------------------------------------
@@ -307,9 +315,10 @@ class LabLoop:
     def _tick(self) -> None:
         if not self._playing:
             try:
-                self._commands.get(timeout=0.05)()
+                item = self._commands.get(timeout=0.05)
             except queue.Empty:
                 return
+            self._apply(*item)
             self._drain()
             return
         self._drain()
@@ -318,6 +327,7 @@ class LabLoop:
         due = self._pace.due(self._speed)
         behind = due - self.sim.time
         if behind > MAX_LAG_S * self._speed:  # CPU can't keep up: drop the backlog, not the UI
+            self._dropped += behind
             self._pace.anchor(self.sim.time)
             behind = 0.0
         n = int(behind / self.dt)
@@ -330,16 +340,20 @@ class LabLoop:
     def _drain(self) -> None:
         while True:
             try:
-                cmd = self._commands.get_nowait()
+                item = self._commands.get_nowait()
             except queue.Empty:
                 break
-            try:
-                cmd()
-            except P.ParamError as exc:
-                self._events.put(LabEvent("warning", "Not applied", str(exc)))
-            except Exception as exc:
-                self._fail("Command failed", f"{type(exc).__name__}: {exc}", exc)
+            self._apply(*item)
         self._publish()
+
+    def _apply(self, queued_at: float, command: Callable[[], None]) -> None:
+        try:
+            command()
+        except P.ParamError as exc:
+            self._events.put(LabEvent("warning", "Not applied", str(exc)))
+        except Exception as exc:
+            self._fail("Command failed", f"{type(exc).__name__}: {exc}", exc)
+        self.latencies_ms.append(1000.0 * (time.perf_counter() - queued_at))
 
     def _advance(self, n: int) -> None:
         """Up to ``n`` physics steps; stops early if the arm diverges or the controller fails."""
@@ -382,6 +396,8 @@ class LabLoop:
             paused_reason=self._paused_reason, diverged=self.sim.diverged,
             trial_running=self._trial_running, whole_run=self._whole_run, program=self._program,
             pulse_active=self.sim.time < self._pulse[1], achieved_speed=self._achieved,
+            lag_s=max(0.0, self._pace.due(self._speed) - self.sim.time) if self._playing else 0.0,
+            dropped_s=self._dropped,
             steps=self._steps, setting=self._setting, version=self._version,
         )
 
