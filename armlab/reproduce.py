@@ -32,6 +32,9 @@ STILL_SPEED_DEG_S = 0.5  # "motion has ended" once |q̇| stays below this
 TAIL_S = 5.0  # window for "still fluctuating at the end"
 UNSTABLE_P2P_DEG = 0.5  # peak-to-peak over the tail that counts as not settled
 SHEET_FORCE_N = 120.0  # paper Fig. 5b
+# simulated seconds per claim: long enough for the slow small-band integrator (C3, C4, C7) and
+# for "unstable over long runs" (C5)
+DURATION_S = {"C1": 10.0, "C2": 15.0, "C3": 30.0, "C4": 30.0, "C5": 30.0, "C6": 10.0, "C7": 30.0}
 
 
 @dataclass(frozen=True)
@@ -101,7 +104,7 @@ class Reproduction:
     def run(self, controller: str, values: dict[str, float], duration_s: float) -> Trial:
         key = (controller, tuple(sorted(values.items())), duration_s)
         if key not in self._cache:
-            d = max(1.0, duration_s * self.scale)
+            d = max(1.0, duration_s * self.scale)  # the quick setting keeps at least 1 s
             self._cache[key] = run_trial(values, controller, d, record_every=RECORD_EVERY)
         return self._cache[key]
 
@@ -111,8 +114,8 @@ class Reproduction:
 
     # C1 -------------------------------------------------------------------------------------
     def c1(self, preset: str) -> tuple[Row, Panel]:
-        free = self.run("epc", self.plant(preset, friction_loss=0.0), 10.0)
-        fric = self.run("epc", self.plant(preset, friction_loss=0.1), 10.0)
+        free = self.run("epc", self.plant(preset, friction_loss=0.0), DURATION_S["C1"])
+        fric = self.run("epc", self.plant(preset, friction_loss=0.1), DURATION_S["C1"])
         i0, i1 = info(free), info(fric)
         n0, n1 = i0["oscillations"], i1["oscillations"]
         t0, t1 = motion_end_s(free), motion_end_s(fric)
@@ -132,11 +135,11 @@ class Reproduction:
     # C2 -------------------------------------------------------------------------------------
     def c2(self, preset: str) -> tuple[Row, Panel]:
         runs = {
-            "exact model": self.run("epc", self.plant(preset), 15.0),
+            "exact model": self.run("epc", self.plant(preset), DURATION_S["C2"]),
             f"+{PAYLOAD_ERROR_KG} kg unknown": self.run(
-                "epc", self.plant(preset, **{"model_error.payload_kg": PAYLOAD_ERROR_KG}), 15.0),
+                "epc", self.plant(preset, **{"model_error.payload_kg": PAYLOAD_ERROR_KG}), DURATION_S["C2"]),
             f"strength +{STRENGTH_ERROR_PCT:g}%": self.run(
-                "epc", self.plant(preset, **{"model_error.strength_pct": STRENGTH_ERROR_PCT}), 15.0),
+                "epc", self.plant(preset, **{"model_error.strength_pct": STRENGTH_ERROR_PCT}), DURATION_S["C2"]),
         }
         e = [info(t)["steady_state_error_deg"] for t in runs.values()]
         step = all(excitation_is_step(t) for t in runs.values())
@@ -157,8 +160,8 @@ class Reproduction:
 
     # C3 -------------------------------------------------------------------------------------
     def c3(self, preset: str) -> tuple[Row, Panel]:
-        epc = self.run("epc", self.plant(preset), 30.0)
-        gsc = self.run("epc-gsc", self.plant(preset), 30.0)
+        epc = self.run("epc", self.plant(preset), DURATION_S["C3"])
+        gsc = self.run("epc-gsc", self.plant(preset), DURATION_S["C3"])
         e_epc, e_gsc = err_deg(epc)[-1], err_deg(gsc)[-1]
         t01 = time_within(gsc, 0.1)
         numbers = (f"final error EPC {s(e_epc, '°')}, EPC+GSC {s(e_gsc, '°')}; EPC+GSC within 0.1° "
@@ -173,9 +176,9 @@ class Reproduction:
 
     # C4 -------------------------------------------------------------------------------------
     def c4(self, preset: str) -> tuple[Row, Panel]:
-        epc = self.run("epc", self.plant(preset), 30.0)
-        gated = self.run("epc-gsc", self.plant(preset), 30.0)
-        ungated = self.run("epc-gsc", self.plant(preset, **{"gsc.gate_deg": UNGATED_DEG}), 30.0)
+        epc = self.run("epc", self.plant(preset), DURATION_S["C4"])
+        gated = self.run("epc-gsc", self.plant(preset), DURATION_S["C4"])
+        ungated = self.run("epc-gsc", self.plant(preset, **{"gsc.gate_deg": UNGATED_DEG}), DURATION_S["C4"])
         ie, ig, iu = info(epc), info(gated), info(ungated)
         eg, eu, e0 = (abs(i["steady_state_error_deg"]) for i in (ig, iu, ie))
         ratio = eu / e0 if e0 > 0 else math.nan
@@ -198,7 +201,7 @@ class Reproduction:
         runs = {}
         for kd in D_SWEEP:
             kds = {f"gsc.{b}.kd": kd for b in ("large", "medium", "small")}
-            runs[f"Kd={kd:g}"] = self.run("epc-gsc", self.plant(preset, **kds), 30.0)
+            runs[f"Kd={kd:g}"] = self.run("epc-gsc", self.plant(preset, **kds), DURATION_S["C5"])
         lo, mid, hi = runs.values()
         e = [abs(info(t)["steady_state_error_deg"]) for t in runs.values()]
         n = min(len(lo.data), len(hi.data))
@@ -221,8 +224,8 @@ class Reproduction:
 
     # C6 -------------------------------------------------------------------------------------
     def c6(self, preset: str, **overrides: float) -> tuple[Row, Panel]:
-        epc = self.run("epc", self.plant(preset, **overrides), 10.0)
-        fepc = self.run("fepc", self.plant(preset, **overrides), 10.0)
+        epc = self.run("epc", self.plant(preset, **overrides), DURATION_S["C6"])
+        fepc = self.run("fepc", self.plant(preset, **overrides), DURATION_S["C6"])
         ie, i_f = info(epc), info(fepc)
         te, tf = ie["settling_time_s"], i_f["settling_time_s"]
         ne, nf = ie["oscillations"], i_f["oscillations"]
@@ -248,7 +251,8 @@ class Reproduction:
     # C7 -------------------------------------------------------------------------------------
     def c7(self, preset: str) -> tuple[Row, Panel]:
         v = self.plant(preset)
-        runs = {name: self.run(name, v, 30.0) for name in ("fepc", "fepc-gsc", "fepc-freeze-gsc", "fepc-then-gsc")}
+        names = ("fepc", "fepc-gsc", "fepc-freeze-gsc", "fepc-then-gsc")
+        runs = {name: self.run(name, v, DURATION_S["C7"]) for name in names}
         fepc, both, s1, s2 = runs.values()
         i_f, ib, i1, i2 = (info(t) for t in runs.values())
         t1, t2 = i1["settling_time_abs_s"], i2["settling_time_abs_s"]  # into 0.5° (DESIGN §4)
@@ -326,20 +330,31 @@ def write_traces(path: Path, panels: list[Panel]) -> None:
                                 *(f"{x:.6f}" for x in row[2:])])
 
 
-def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: float, quick: bool) -> Path:
+def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: float, quick: bool,
+                 scale: float = 1.0) -> Path:
     lines = [
         "# armlab reproduction of the paper's claims",
         "",
         f"`armlab reproduce{' --quick' if quick else ''}` — {wall_s:.1f} s wall. Target 75°, start 0°, "
         "antagonist activation 0.1, Table 1 gains, unless a row says otherwise. Each claim is run under "
-        "arm26 (the physiological plant) and under the preset built to show it.",
+        "arm26 (the physiological plant) and under the preset built to show it. Run lengths: "
+        + ", ".join(f"{c} {max(1.0, d * scale):g} s" for c, d in DURATION_S.items()) + ".",
         "",
         "| claim | preset | measured | verdict | why |",
         "|---|---|---|---|---|",
     ]
     cell = lambda text: text.replace("|", "\\|")  # a pipe inside a cell would end it
     lines += [f"| {r.claim} | {cell(r.preset)} | {cell(r.numbers)} | {r.verdict} | {cell(r.why)} |" for r in rows]
-    lines += ["", "## Plants", ""]
+    lines += [
+        "",
+        "Notes. MuJoCo's `frictionloss` is a soft constraint: an arm inside the friction dead band still "
+        "creeps toward equilibrium (C2 gives the rate), so EPC's 'steady' error shrinks with run length and the "
+        "PID's last tenth of a degree is slow. FEPC's gains and the schemes' thresholds are not in the paper; "
+        "fig11/fig12 change k_v only (C6 shows the default gains too).",
+        "",
+        "## Plants",
+        "",
+    ]
     lines += [f"- **{p.name}**: {p.summary}. {p.why}." for p in PRESETS.values()]
     lines += ["", "## Figures", ""]
     for claim, png in figures.items():
@@ -369,7 +384,7 @@ def reproduce(out: str | Path = "reproduction", quick: bool = False, figures: bo
             from .figures import plot_claim
 
             pngs[claim] = plot_claim(out / f"{claim}.png", claim, title, panels).name
-    write_report(out, rows, pngs, time.perf_counter() - t0, quick)
+    write_report(out, rows, pngs, time.perf_counter() - t0, quick, rep.scale)
     return rows
 
 
