@@ -174,3 +174,11 @@ def test_gsc_bands_and_gate_follow_the_error():
     assert np.all(band[near] == 1)
     wide = run("epc-gsc", 5.0, gsc__gate_deg=130.0)
     assert np.any(wide.column("ctrl.band") == 3)  # ungated, the large band runs too
+
+
+def test_predictor_knows_the_payload_but_not_the_unknown_one():
+    base = solve_equilibrium(values()).activation[0]
+    assert solve_equilibrium(values(model_error__payload_kg=0.5)).activation[0] == base
+    assert solve_equilibrium(values(payload_kg=0.5)).activation[0] > base + 0.05
+    # a predictor that believes the muscles 10% stronger asks for less activation
+    assert solve_equilibrium(values(model_error__strength_pct=10.0)).activation[0] < base

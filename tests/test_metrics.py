@@ -98,3 +98,26 @@ def test_trial_metrics_of_a_real_run_are_json_clean():
     assert out["settling_time_s"] is None  # 2 s of an overdamped EPC rise: not there yet
     text = json.dumps(out, allow_nan=False)  # raises on NaN: missing values must be null
     assert '"settling_time_s": null' in text
+
+
+def test_diverged_trial_has_no_settling_time():
+    from armlab.trial import Trial
+
+    t = np.arange(0.0, 1.0, 0.01)
+    angle = np.radians(np.full_like(t, 75.0))  # sits on the target, then the run failed
+    tr = Trial("epc", P.resolve({}), ["time", "angle"], np.column_stack([t, angle]), True, "boom", 1)
+    out = trial_metrics(tr)
+    assert out["diverged"] is True
+    assert out["settling_time_s"] is None and out["settling_time_abs_s"] is None
+    assert "feedforward" not in out  # no EPC signals recorded
+
+
+def test_cli_json_carries_every_metric(capsys):
+    from armlab.cli import main
+
+    assert main(["run", "--controller", "epc-gsc", "--duration", "1", "--every", "10", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for k in (*KEYS, "diverged", "feedforward"):
+        assert k in out
+    assert out["settling_time_s"] is None  # 1 s is not enough to settle
+    assert set(out["feedforward"]) == {"flexor", "extensor"}
