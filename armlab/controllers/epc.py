@@ -145,7 +145,6 @@ class EpcController(Controller):
     summary = "equilibrium-point feedforward: a step to the predicted (a*, a_ant)"
 
     def reset(self, values, model_path=None):
-        self.values = values
         self.eq = solve_equilibrium(values, model_path)
         self.target = self.eq.target_rad
         self.feedforward = self.eq.activation
