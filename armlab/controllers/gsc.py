@@ -111,7 +111,8 @@ class PidClock:
         self.last_time: float | None = None
 
     def __call__(self, snap) -> tuple[float, float, float]:
-        dt = 0.0 if self.last_time is None else snap.time - self.last_time
+        # a clock that jumps back (the arm was reset under a live controller) integrates nothing
+        dt = 0.0 if self.last_time is None else max(0.0, snap.time - self.last_time)
         self.last_time = snap.time
         # derivative on the measurement: with a fixed target ė = −q̇, and no kick at t = 0
         return self.target - snap.angle, -snap.velocity, dt
