@@ -212,18 +212,17 @@ def read_results(path: Path) -> tuple[list[str], np.ndarray]:
     return rows[0], np.array([[num(x) for x in r] for r in rows[1:]], dtype=float).reshape(-1, len(rows[0]))
 
 
-def plot_results(path: Path, axes: list[Axis], metric: str, png: Path) -> Path:
-    """Heat map of ``metric`` over a two-parameter grid (a curve for one parameter)."""
-    import matplotlib
+def draw_results(axes: list[Axis], header: list[str], data: np.ndarray, metric: str):
+    """A matplotlib Figure: heat map of ``metric`` over two parameters, a curve over one."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    header, data = read_results(path)
     if metric not in header:
         raise P.ParamError(f"--plot: unknown metric '{metric}'; choose from {', '.join(METRIC_COLUMNS)}")
     col = header.index(metric)
-    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=110)
+    fig = Figure(figsize=(6.4, 4.8), dpi=110)
+    FigureCanvasAgg(fig)  # no pyplot: safe from the lab's threads
+    ax = fig.add_subplot()
     if len(axes) == 1:
         order = np.argsort(data[:, 0])
         ax.plot(data[order, 0], data[order, col], "o-")
@@ -242,8 +241,13 @@ def plot_results(path: Path, axes: list[Axis], metric: str, png: Path) -> Path:
         ax.set_ylabel(axes[1].name)
     ax.set_title(f"{metric} over the sweep")
     fig.tight_layout()
-    fig.savefig(png)
-    plt.close(fig)
+    return fig
+
+
+def plot_results(path: Path, axes: list[Axis], metric: str, png: Path) -> Path:
+    """Heat map (or curve) of ``metric`` from a sweep CSV, saved as PNG."""
+    header, data = read_results(path)
+    draw_results(axes, header, data, metric).savefig(png)
     return png
 
 

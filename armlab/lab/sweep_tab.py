@@ -1,0 +1,137 @@
+"""The lab's Sweep tab: a small grid in the background, its heat map, and one-click loading.
+
+Builds on :class:`BackgroundSweep` (no viser there). The trials run in a worker process, so the
+live arm keeps real time; a row loads into the live arm through the loop's ``set_params``, the
+same command path as a preset.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import viser
+
+from .. import params as P
+from ..sweep import METRIC_COLUMNS, Axis, draw_results
+from .loop import LabLoop
+from .sweep_runner import MAX_TRIALS, BackgroundSweep
+
+NONE = "(none)"
+METRICS = tuple(m for m in METRIC_COLUMNS if m not in ("diverged", "final_angle_deg"))
+
+
+def _row_text(axes: list[Axis], metric: str, row: list) -> str:
+    point = ", ".join(f"{a.name}={v:g}" for a, v in zip(axes, row))
+    value = row[len(axes) + METRIC_COLUMNS.index(metric)]
+    shown = "none" if value is None else f"{value:.4g}"
+    return f"{point} → {metric} {shown}"
+
+
+class SweepPanel:
+    """Controls, progress and result of the lab's sweep, inside the current GUI container."""
+
+    def __init__(self, server: viser.ViserServer, loop: LabLoop):
+        self.server, self.loop = server, loop
+        self.runner = BackgroundSweep()
+        self._shown_rows = -1
+        gui = server.gui
+        names = tuple(p.name for p in P.PARAMS)
+        gui.add_markdown(f"Run the current controller over a grid (at most {MAX_TRIALS} trials) "
+                         "while the arm keeps running; then load the best setting.")
+        self.axis_inputs = []
+        for k, (default, lo, hi, n) in enumerate((("fepc.k_l", 0.0, 2.0, 5), (NONE, 0.0, 1.0, 1))):
+            with gui.add_folder(f"Parameter {k + 1}"):
+                name = gui.add_dropdown("Name", (NONE, *names) if k else names,
+                                        initial_value=default if default in names or default == NONE else names[0])
+                start = gui.add_number("From", lo, step=0.001)
+                stop = gui.add_number("To", hi, step=0.001)
+                count = gui.add_number("Points", n, min=1, max=MAX_TRIALS, step=1)
+            self.axis_inputs.append((name, start, stop, count))
+        self.duration = gui.add_number("Trial length (s)", 5.0, min=0.1, max=30.0, step=0.1)
+        self.metric = gui.add_dropdown("Rank by", METRICS, initial_value="settling_time_s")
+        buttons = gui.add_button_group("Sweep", ("Run sweep", "Cancel"))
+        buttons.on_click(lambda e: self._on_button(e))
+        self.progress = gui.add_progress_bar(0.0)
+        self.status = gui.add_markdown("")
+        self.image = gui.add_image(np.full((48, 64, 3), 255, np.uint8), label="Result", visible=False)
+        self.best = gui.add_dropdown("Result rows (best first)", ("(no results yet)",))
+        load = gui.add_button("Load into the live arm", icon=viser.Icon.ARROW_BIG_DOWN_LINES)
+        load.on_click(lambda e: self._on_load(e))
+        self.metric.on_update(lambda e: self._refresh(force=True))
+
+    def _axes(self) -> list[Axis]:
+        axes = []
+        for name, start, stop, count in self.axis_inputs:
+            if name.value == NONE:
+                continue
+            n = int(count.value)
+            p = P.BY_NAME[name.value]
+            lo, hi = P.check_value(p.name, start.value), P.check_value(p.name, stop.value)
+            axes.append(Axis(p.name, tuple(float(x) for x in np.linspace(lo, hi, max(1, n)))))
+        if len({a.name for a in axes}) != len(axes):
+            raise P.ParamError("sweep two different parameters")
+        return axes
+
+    def _on_button(self, event) -> None:
+        if event.target.value == "Cancel":
+            self.runner.cancel()
+            return
+        try:
+            s = self.loop.status()
+            self.runner.start(s.controller, self._axes(), s.values, float(self.duration.value))
+            self._controller = s.controller
+        except P.ParamError as exc:
+            if event.client is not None:
+                event.client.add_notification("Sweep not started", str(exc), color="yellow",
+                                              auto_close_seconds=6.0)
+            return
+        self._shown_rows = -1
+
+    def _on_load(self, event) -> None:
+        state = self.runner.state()
+        rows = self.runner.ranked(self.metric.value)
+        texts = [_row_text(state.axes, self.metric.value, r) for r in rows]
+        if self.best.value not in texts:
+            return
+        row = rows[texts.index(self.best.value)]
+        chosen = {a.name: v for a, v in zip(state.axes, row)}
+        try:
+            self.loop.set_params({**self.loop.status().values, **chosen}, getattr(self, "_controller", None))
+        except P.ParamError as exc:
+            if event.client is not None:
+                event.client.add_notification("Not loaded", str(exc), color="red")
+
+    def sync(self) -> None:
+        """Called from the app's pump thread: progress and, when rows change, the result."""
+        self._refresh()
+
+    def _refresh(self, force: bool = False) -> None:
+        s = self.runner.state()
+        if s.total:
+            self.progress.value = 100.0 * s.done / s.total
+        text = (f"Running: {s.done}/{s.total} trials…" if s.running else
+                f"{s.done}/{s.total} trials" + (f" in {s.wall_s:.1f} s" if s.wall_s else "")
+                + (f" — {s.error}" if s.error else "") if s.total else "")
+        if self.status.content != text:
+            self.status.content = text
+        if s.done == self._shown_rows and not force:
+            return
+        self._shown_rows = s.done
+        if not s.rows:
+            return
+        metric = self.metric.value
+        ranked = self.runner.ranked(metric)
+        options = tuple(_row_text(s.axes, metric, r) for r in ranked[:50])
+        self.best.options = options
+        self.best.value = options[0]
+        if len(s.axes) <= 2:
+            header = [a.name for a in s.axes] + METRIC_COLUMNS
+            data = np.array([[math.nan if x is None else float(x) for x in r] for r in s.rows], dtype=float)
+            fig = draw_results(s.axes, header, data, metric)
+            fig.canvas.draw()
+            self.image.image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+            self.image.visible = True
+
+    def close(self) -> None:
+        self.runner.close()
