@@ -36,6 +36,7 @@ class Preset:
     summary: str  # one line for `armlab presets`
     values: dict[str, float] = field(default_factory=dict)  # overrides of the defaults
     why: str = ""  # what the preset changes and why
+    controller: str | None = None  # the controller the figure shows (the lab switches to it)
 
 
 PRESETS: dict[str, Preset] = {
@@ -52,24 +53,28 @@ PRESETS: dict[str, Preset] = {
             "Fig. 6b: the less damped plant without joint friction (EPC's terminal oscillation)",
             {**LESS_DAMPED, "friction_loss": 0.0},
             LESS_DAMPED_WHY + "; friction_loss 0 as in Fig. 6b (compare with --set friction_loss=0.1)",
+            controller="epc",
         ),
         Preset(
             "fig7",
             "Fig. 7: EPC alone vs EPC+GSC to 75 deg on the less damped plant",
             dict(LESS_DAMPED),
             LESS_DAMPED_WHY + "; friction 0.1 and Table 1 gains as in the paper",
+            controller="epc-gsc",
         ),
         Preset(
             "fig8",
             "Fig. 8: GSC gated near steady state (gate 5 deg; ungated = --set gsc.gate_deg=130)",
             dict(LESS_DAMPED),
             LESS_DAMPED_WHY + "; gate 5 deg (the large-error band threshold)",
+            controller="epc-gsc",
         ),
         Preset(
             "fig9",
             "Fig. 9: the D sweep (set gsc.*.kd to 0.0002 or 0.02) on the less damped plant",
             dict(LESS_DAMPED),
             LESS_DAMPED_WHY + "; Kd at the Table 1 value 0.0085 in every band",
+            controller="epc-gsc",
         ),
         Preset(
             "fig11",
@@ -77,12 +82,14 @@ PRESETS: dict[str, Preset] = {
             {**LESS_DAMPED, **FEPC_LESS_DAMPED},
             LESS_DAMPED_WHY + "; the paper gives no FEPC gains and the defaults (k_l 1, k_v 1) swing as much as "
             "EPC on this plant, so k_v 2 (best of a 3x4 grid)",
+            controller="fepc",
         ),
         Preset(
             "fig12",
             "Fig. 12: FEPC+GSC at once vs the two segmented schemes, plant and gains of fig11",
             {**LESS_DAMPED, **FEPC_LESS_DAMPED},
             LESS_DAMPED_WHY + "; FEPC gains as fig11; scheme thresholds at their defaults",
+            controller="fepc-then-gsc",
         ),
     )
 }
@@ -103,7 +110,8 @@ def preset_values(name: str) -> dict[str, float]:
 def cmd_presets(args) -> int:
     width = max(len(n) for n in PRESETS)
     for p in PRESETS.values():
-        print(f"{p.name.ljust(width)}  {p.summary}")
+        shows = f"  [{p.controller}]" if p.controller else ""
+        print(f"{p.name.ljust(width)}  {p.summary}{shows}")
     return 0
 
 

@@ -68,3 +68,10 @@ def test_fig6_plant_makes_epc_oscillate_where_arm26_does_not():
     arm26, fig6 = epc("arm26"), epc("fig6")
     assert arm26["oscillations"] == 0 and arm26["overshoot_pct"] == 0.0
     assert fig6["oscillations"] >= 2 and fig6["overshoot_pct"] > 10.0
+
+
+def test_preset_controllers_exist():
+    from armlab.controllers import CONTROLLERS
+
+    for p in PRESETS.values():
+        assert p.controller is None or p.controller in CONTROLLERS
