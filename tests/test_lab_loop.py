@@ -181,3 +181,43 @@ def test_params_upload_is_validated():
     assert "target_deg" in msg and "bogus" in msg and "payload_kg" in msg and "'x'" in msg
     with pytest.raises(P.ParamError):
         exchange.parse_params_json(b"not json", names)
+
+
+def test_scene_draws_another_model_in_the_same_naming(tmp_path):
+    """Every geom type the MJCF uses gets a node; nothing depends on the elbow's own shapes."""
+    import numpy as np
+    import viser
+
+    from armlab.lab.scene import MujocoScene
+    from armlab.plant import default_model_path, load_model
+
+    xml = default_model_path().read_text()
+    xml = xml.replace('<camera name="overview" pos="0.25 -0.9 0.1" xyaxes="1 0.25 0 0 0 1"/>',
+                      '<geom name="floor" type="plane" size="0.5 0.5 0.01" pos="0 0 -0.5"/>')
+    xml = xml.replace('type="capsule" fromto="0 0 -0.03 0 0 -0.25" size="0.026"',
+                      'type="box" pos="0 0 -0.14" size="0.02 0.02 0.11"')
+    xml = xml.replace('<geom name="hand" type="ellipsoid"', '<geom name="hand" type="mesh" mesh="tetra"')
+    xml = xml.replace("<worldbody>", '<asset><mesh name="tetra" vertex="0 0 0  0.04 0 0  0 0.04 0  0 0 0.04"/>'
+                      "</asset>\n  <worldbody>")
+    path = tmp_path / "variant.xml"
+    path.write_text(xml)
+    model, index = load_model(path)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        scene = MujocoScene(server, model, index)
+        kinds = {int(model.geom_type[g]) for g in scene.geoms}
+        assert len(kinds) >= 6  # plane, sphere, capsule, box, cylinder, mesh (+ ellipsoid gone)
+        forearm = scene.bodies[model.body("forearm").id]
+        scene.update(0.0, 1.0, (0.1, 0.9), payload_visible=False)
+        before = np.array(forearm.wxyz)
+        scene.update(1.2, 1.0, (0.1, 0.9), payload_visible=True)
+        assert np.abs(np.array(forearm.wxyz) - before).max() > 0.1
+        payload_geom = model.geom("payload").id
+        assert all(h.visible for h in scene.geoms[payload_geom])
+        assert len(scene.tendons) == model.ntendon
+        loop = LabLoop(model_path=path).start()  # the simulation takes the same file
+        loop.play()
+        assert loop.wait_for(lambda s: s.snapshot.time > 0.1, 10)
+        loop.stop()
+    finally:
+        server.stop()

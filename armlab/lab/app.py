@@ -50,23 +50,23 @@ class LabApp:
                  controller: str = "constant", model_path: str | Path | None = None):
         self.loop = LabLoop(values, controller, model_path)
         self.server = viser.ViserServer(host=host, port=port, label="armlab", verbose=False)
-        self.server.gui.configure_theme(control_width="large", show_share_button=False,
-                                        brand_color=(217, 72, 15))
-        self.server.gui.main_panel.dock_right()
-        model, index = load_model(model_path)  # the scene's own copy: kinematics only
-        self.scene = MujocoScene(self.server, model, index)
-        # a light backdrop behind the arm's plane of motion, to read positions against
-        self.server.scene.add_grid("/backdrop", width=1.0, height=1.0, plane="xz", cell_size=0.05,
-                                   section_size=0.25, cell_color=(230, 230, 230),
-                                   section_color=(200, 200, 200), position=(0.0, 0.06, 0.0))
-        self.server.gui.add_markdown("**armlab** · a muscle-driven elbow")
-        self.controls = LabControls(self.server, self.loop, STATIC_DIR)
-        panel = self.server.gui.add_panel()
-        with panel.add_tab("Plots", viser.Icon.CHART_LINE):
-            self.metrics_md = self.server.gui.add_markdown(format_metrics(None))
-            self.plots = LivePlots(self.server)
-        panel.dock_left()
-        panel.set_width(520)
+        try:
+            self.server.gui.configure_theme(control_width="large", show_share_button=False,
+                                            brand_color=(217, 72, 15))
+            self.server.gui.main_panel.dock_right()
+            model, index = load_model(model_path)  # the scene's own copy: kinematics only
+            self.scene = MujocoScene(self.server, model, index)
+            self.server.gui.add_markdown("**armlab** · a muscle-driven elbow")
+            self.controls = LabControls(self.server, self.loop, STATIC_DIR)
+            panel = self.server.gui.add_panel()
+            with panel.add_tab("Plots", viser.Icon.CHART_LINE):
+                self.metrics_md = self.server.gui.add_markdown(format_metrics(None))
+                self.plots = LivePlots(self.server)
+            panel.dock_left()
+            panel.set_width(520)
+        except BaseException:  # don't leave a listening server behind a failed start
+            self.server.stop()
+            raise
         self.frames = 0  # scene frames sent
         self.plot_updates = 0
         self._stop = threading.Event()

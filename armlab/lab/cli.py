@@ -46,7 +46,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
               file=sys.stderr)
     app = LabApp(host=args.host, port=args.port, values=values, controller=controller, model_path=args.model)
     app.start()
-    print(f"armlab lab: {app.url}  (Ctrl-C to stop)", flush=True)
+    bound = app.server.get_host()
+    where = f" (bound to {bound}:{app.port})" if bound not in ("127.0.0.1", "localhost") else ""
+    print(f"armlab lab: {app.url}{where}  (Ctrl-C to stop)", flush=True)
     done = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:

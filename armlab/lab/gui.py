@@ -109,7 +109,7 @@ class LabControls:
         gui = self.server.gui
         self.play_btn = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY, color="green")
         self.play_btn.on_click(lambda _: self._toggle_play())
-        row = gui.add_button_group("Also", ("Step 1 ms", "Reset"))
+        row = gui.add_button_group("Step · reset", ("Step 1 ms", "Reset"))
         row.on_click(lambda e: self.loop.step(1) if e.target.value == "Step 1 ms" else self.loop.reset())
         lo, hi = SPEED_RANGE
         speed = gui.add_slider("Speed (× real time)", min=lo, max=hi, step=0.1, initial_value=1.0,
@@ -293,8 +293,8 @@ class LabControls:
 
 def status_text(s: LabStatus) -> str:
     """One line for a newcomer: what is happening, where the arm is, where it should go."""
-    state = ("running trial…" if s.trial_running else
-             f"▶ running ×{s.speed:g}" if s.playing else "⏸ paused")
+    state = ("Running trial…" if s.trial_running else
+             f"Running ×{s.speed:g}" if s.playing else "Paused")
     text = (f"**{state}** · t = {s.snapshot.time:.2f} s · angle **{math.degrees(s.snapshot.angle):.1f}°**"
             f" → target {s.target_deg:.1f}° · `{s.controller}`")
     if s.pulse_active:

@@ -21,7 +21,7 @@ REST_RGB = np.array([0.2, 0.25, 0.2])
 ACTIVE_RGB = np.array([0.9, 0.4, 0.2])
 GHOST_OPACITY = 0.22
 GHOST_RGB = (90, 170, 255)
-SKELETON_OPACITY = 0.6  # see-through bones: the tendons run inside the upper arm's capsule
+SKELETON_OPACITY = 0.45  # see-through bones: the tendons run inside the upper arm's capsule
 DIAL_STEP_DEG = 30  # angle labels around the joint every this many degrees
 TENDON_POINTS = 40  # every tendon drawn as this many points, so the line node keeps its size
 ARC_POINTS = 12  # points on each arc around a wrapping geom
@@ -90,8 +90,13 @@ class MujocoScene:
                 f"{root}/tendon_{self._name(mujoco.mjtObj.mjOBJ_TENDON, t)}",
                 points=np.zeros((TENDON_POINTS - 1, 2, 3), np.float32),
                 colors=np.zeros((TENDON_POINTS - 1, 2, 3), np.uint8),
-                thickness=max(2.0 * float(model.tendon_width[t]), 0.010),
+                thickness=max(2.0 * float(model.tendon_width[t]), 0.012),
             )
+            for t in range(model.ntendon)
+        }
+        self.tendon_labels = {
+            t: server.scene.add_label(f"{root}/tendon_label_{self._name(mujoco.mjtObj.mjOBJ_TENDON, t)}",
+                                      self._name(mujoco.mjtObj.mjOBJ_TENDON, t), font_screen_scale=0.7)
             for t in range(model.ntendon)
         }
         self.target_label = server.scene.add_label(f"{root}/target_label", "target", font_screen_scale=0.9)
@@ -202,6 +207,22 @@ class MujocoScene:
         # 1.7: the view is usually narrower than tall, between the two panels
         distance = 1.7 * radius / math.tan(0.5 * float(cam.fov))
         cam.position, cam.look_at, cam.up = tuple(centre - distance * forward), tuple(centre), (0.0, 0.0, 1.0)
+        self._add_backdrop(centre, radius, centre - distance * forward)
+
+    def _add_backdrop(self, centre: np.ndarray, radius: float, eye: np.ndarray) -> None:
+        """A light grid in the plane of motion, behind the model as the camera sees it."""
+        m, d = self.model, self.data
+        axis = d.xaxis[self.index.joint] / np.linalg.norm(d.xaxis[self.index.joint])
+        if np.dot(eye - centre, axis) > 0:
+            axis = -axis  # the grid goes on the far side
+        depth = float(np.max(np.dot(d.geom_xpos - centre, axis) + m.geom_rbound)) if m.ngeom else 0.0
+        quat = np.empty(4)
+        mujoco.mju_quatZ2Vec(quat, axis)
+        cell = _nice(radius / 6)  # e.g. 5 cm cells for the elbow
+        self.server.scene.add_grid(
+            f"{self.root}/backdrop", width=3 * radius, height=3 * radius, plane="xy", wxyz=tuple(quat),
+            position=tuple(centre + (max(depth, 0.0) + 0.02) * axis), cell_size=cell,
+            section_size=5 * cell, cell_color=(230, 230, 230), section_color=(200, 200, 200))
 
     # --- per frame -----------------------------------------------------------------------------
     def update(self, angle_rad: float, target_rad: float, activations: tuple[float, ...],
@@ -228,6 +249,7 @@ class MujocoScene:
             for t, h in self.tendons.items():
                 pts = self._tendon_path(t)
                 h.points = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
+                self.tendon_labels[t].position = pts[0]  # the origin end: it names the muscle
                 a = activations[self.index.tendons.index(t)] if t in self.index.tendons else 0.0
                 h.colors = np.broadcast_to(np.array(activation_rgb(a), np.uint8), h.points.shape).copy()
             if payload_visible != self._payload_visible:
@@ -279,6 +301,12 @@ class MujocoScene:
             v = (math.sin((1 - s) * omega) * a / na + math.sin(s * omega) * b / nb) / math.sin(omega)
             out.append(c + R @ (v * (na + s * (nb - na))))
         return out
+
+
+def _nice(x: float) -> float:
+    """The 1-2-5 series value nearest below ``x`` (grid spacing)."""
+    p = 10 ** math.floor(math.log10(x))
+    return max(m * p for m in (1, 2, 5) if m * p <= x)
 
 
 def _fixed_length(path: np.ndarray, n: int) -> np.ndarray:
