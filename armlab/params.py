@@ -86,7 +86,7 @@ def _controller_params() -> list[Param]:
         # segmented schemes (paper Fig. 12)
         Param("scheme.e_fix_deg", "deg", 0.0, 45.0, 2.0,
               "scheme 1 freezes FEPC's length at equilibrium and hands over to GSC once |e| < this"
-              " (not in the paper; at 5 deg the switch comes mid-rise and settling takes ~25 s)", "scheme", 0.1),
+              " (not in the paper; with 5 deg the switch comes mid-rise and a_ant 0.2 needs 32 s to come within 0.1 deg, 8 s with 2)", "scheme", 0.1),
         Param("scheme.still_deg_s", "deg/s", 0.0, 50.0, 0.5, "scheme 2: the joint counts as still below this speed", "scheme", 0.01),
         Param("scheme.still_time_s", "s", 0.0, 5.0, 0.2, "scheme 2 adds GSC once the joint was still this long", "scheme", 0.01),
     ]
