@@ -40,6 +40,15 @@ def resolve_values(args) -> dict[str, float]:
     return P.resolve(*layers)
 
 
+def _preset_controller(name: str | None) -> str | None:
+    if not name:
+        return None
+    from .presets import PRESETS
+
+    preset = PRESETS.get(name)
+    return preset.controller if preset else None
+
+
 def cmd_params(args) -> int:
     print(P.table())
     return 0
@@ -48,6 +57,8 @@ def cmd_params(args) -> int:
 def cmd_run(args) -> int:
     from .trial import run_trial
 
+    if args.controller is None:  # the preset's figure shows a controller; else the baseline
+        args.controller = _preset_controller(args.preset) or "constant"
     if args.controller not in CONTROLLERS:
         return _fail(f"unknown controller '{args.controller}'; choose from {', '.join(CONTROLLERS)}")
     if not (args.duration > 0 and math.isfinite(args.duration)):
@@ -99,7 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("params", help="list every tunable parameter").set_defaults(func=cmd_params)
 
     run = sub.add_parser("run", help="run one headless trial")
-    run.add_argument("--controller", default="constant", help=f"one of: {', '.join(CONTROLLERS)}")
+    run.add_argument("--controller", help=f"one of: {', '.join(CONTROLLERS)} "
+                     "(default: the preset's, else constant)")
     run.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
     _add_values_args(run)
     run.add_argument("--csv", help="write the trace here, one row per --every steps")

@@ -90,3 +90,12 @@ def test_console_script_runs():
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     assert done.stderr.strip() == "armlab: target_deg=999 is outside the allowed range [0, 130] deg"
+
+
+def test_preset_brings_its_controller_unless_one_is_given(capsys):
+    assert main(["run", "--preset", "fig11", "--duration", "0.2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["controller"] == "fepc"
+    assert main(["run", "--preset", "fig11", "--controller", "epc", "--duration", "0.2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["controller"] == "epc"
+    assert main(["run", "--preset", "fig99", "--duration", "0.2"]) == 2
+    assert "fig99" in capsys.readouterr().err
