@@ -113,12 +113,30 @@ def test_target_slider_moves_arm_and_plot(browser, lab, tmp_path):
     assert _until(lambda: max(abs(a - b) for a, b in zip(_pose(page, FOREARM), pose_before)) > 0.05), \
         "the forearm's pose did not change in the browser"
 
-    # a screenshot, for the README when asked
-    for btn in page.locator("button.mantine-Notification-closeButton").all():
-        try:
-            btn.click(timeout=1000, force=True)
-        except Exception:
-            pass
+    # a screenshot, for the README when asked: EPC kept as baseline, FEPC run over it
+    loop = lab.loop
+    try:
+        from armlab.presets import PRESETS
+        setting = dict(PRESETS["fig11"].values) if "fig11" in PRESETS else {}
+    except ImportError:
+        setting = {}
+    loop.set_params(setting, controller="epc")
+    loop.run_trial(5.0)
+    assert loop.wait_for(lambda s: s.whole_run and s.controller == "epc", 30)
+    loop.keep_baseline()
+    loop.set_controller("fepc")
+    loop.run_trial(5.0)
+    assert loop.wait_for(lambda s: s.whole_run and s.controller == "fepc", 30)
+    assert _until(lambda: _plot_target_last(page, angle_uuid, target_series) == pytest.approx(75.0))
+    slider.blur()
+    page.wait_for_timeout(1500)  # let the pump send the last curves and the metrics
+    # Run trial shows the complete curves: the browser's angle plot spans the whole 5 s
+    last_x, x_max = page.evaluate("(u) => { const c = window.__viserTestpoints.uplots[u].chart;"
+                                  " const x = c.data[0]; return [x[x.length - 1], c.scales.x.max]; }", angle_uuid)
+    assert last_x == pytest.approx(5.0) and x_max == pytest.approx(5.0)
+    # viser's "software WebGL" notice is about this headless machine, not the lab
+    page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
+    page.wait_for_timeout(300)
     out = REPO / "static" / "screenshot.png" if os.environ.get("ARMLAB_SCREENSHOT") else tmp_path / "lab.png"
     page.screenshot(path=str(out))
     assert out.stat().st_size > 10_000

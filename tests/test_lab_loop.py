@@ -221,3 +221,24 @@ def test_scene_draws_another_model_in_the_same_naming(tmp_path):
         loop.stop()
     finally:
         server.stop()
+
+
+def test_no_parameter_value_ends_the_loop():
+    """Every declared parameter at both ends of its range, mid-run: paused or refused, never dead."""
+    loop = LabLoop(controller="epc").start()
+    try:
+        loop.set_speed(10.0)
+        for p in P.PARAMS:
+            for v in (p.lo, p.hi, p.default):
+                loop.play()
+                loop.set_param(p.name, v)
+                loop.step(20)
+            loop.flush()
+            assert loop.alive, p.name
+        for name in CONTROLLERS:
+            loop.set_controller(name)
+        loop.set_params({})  # back to the defaults
+        loop.play()
+        assert loop.wait_for(lambda s: s.playing and not s.diverged and s.snapshot.time > 0.2, 20)
+    finally:
+        loop.stop()

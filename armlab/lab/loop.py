@@ -72,7 +72,7 @@ class LabStatus:
     lag_s: float  # simulated seconds the loop is behind its schedule now (caught up next ticks)
     dropped_s: float  # simulated seconds skipped since start because the CPU could not keep up
     steps: int  # physics steps since the server started
-    setting: int  # increases when a whole setting is replaced (preset, upload): resync controls
+    setting: int  # increases when the controls must be resynced: preset, upload, a refused value
     version: int  # increases whenever anything above changes
 
 
@@ -380,7 +380,8 @@ class LabLoop:
                 return
             snap = self._snap = sim.snapshot()
             self._steps += 1
-            if self._steps % self.record_every == 0:
+            self._run_steps += 1
+            if self._run_steps % self.record_every == 0:  # rows on a 10 ms grid from the reset
                 self._record(snap)
 
     def _record(self, snap: Snapshot) -> None:
@@ -420,6 +421,7 @@ class LabLoop:
         self.sim.reset(self._values["initial_deg"], self._ctrl.initial_activation())
         self._snap = self.sim.snapshot()
         self._signal_names = sorted(self._ctrl.signals())
+        self._run_steps = 0
         self.record.clear(Snapshot.columns() + [f"ctrl.{k}" for k in self._signal_names]
                           + [TARGET_COLUMN])
         self._program_t0 = self.sim.time
@@ -434,10 +436,19 @@ class LabLoop:
         self._publish()
 
     def _apply_values(self, changes: dict[str, float]) -> None:
+        before = dict(self._values)
         self._values.update(changes)
-        self._values_public = dict(self._values)
         names = set(changes)
-        self.sim.configure(plant_values(self._values))  # cheap, and always what the plant runs
+        try:
+            self.sim.configure(plant_values(self._values))  # cheap, and always what the plant runs
+        except (ArithmeticError, ValueError) as exc:  # the muscle model has no state there
+            self._values = before
+            self.sim.configure(plant_values(before))
+            self._setting += 1  # the sliders must go back to the kept values
+            told = ", ".join(f"{n}={v:g}" for n, v in changes.items())
+            raise P.ParamError(f"{told} not applied, setting kept: the muscle model fails at the "
+                               f"current state ({type(exc).__name__}: {exc})") from None
+        self._values_public = dict(self._values)
         if names - {"target_deg", "initial_deg"}:
             # The controller reads its parameters at reset; mid-run that restarts its internal
             # state (integrators) but keeps the arm moving where it is.
@@ -492,6 +503,8 @@ class LabLoop:
             self._publish()
             if self._paused_reason:  # controller failed
                 break
+        if self._run_steps % self.record_every:  # the trial's last state, off the 10 ms grid
+            self._record(self._snap)
         self._trial_running = False
         self._whole_run = True
         self._set_playing(False, reason=self._paused_reason)

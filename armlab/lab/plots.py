@@ -50,13 +50,13 @@ CHARTS: dict[str, tuple[str, tuple[Curve, ...]]] = {
 }
 
 
-def _series(curves: tuple[Curve, ...], with_baseline: bool) -> tuple[up.Series, ...]:
+def _series(curves: tuple[Curve, ...]) -> tuple[up.Series, ...]:
     """x, then the baseline curves (drawn first, so beneath), then the live curves."""
     out = [up.Series(label="t (s)")]
     for c in curves:
         if c.baseline:
             out.append(up.Series(label=f"baseline {c.label}", stroke=BASELINE, width=1.5,
-                                 dash=(4, 4), show=with_baseline))
+                                 dash=(4, 4)))
     for c in curves:
         out.append(up.Series(label=c.label, stroke=c.color, width=2, **({"dash": c.dash} if c.dash else {})))
     return tuple(out)
@@ -65,18 +65,18 @@ def _series(curves: tuple[Curve, ...], with_baseline: bool) -> tuple[up.Series, 
 class LivePlots:
     """The four charts; :meth:`show` draws a slice of the run record (and the baseline).
 
-    uPlot loses a chart's y axis when a series is null throughout, so a missing baseline is
-    drawn as a hidden copy of the live curve rather than as NaN.
+    The series never change after creation: viser rebuilds a chart whose series change and
+    then keeps a stale x range. uPlot loses a chart's y axis when a series is null throughout,
+    so a missing baseline is a copy of the live curve, hidden beneath it, rather than NaN.
     """
 
     def __init__(self, server: viser.ViserServer, height: int = 170):
         self.handles: dict[str, viser.GuiUplotHandle] = {}
-        self._with_baseline = False
         for key, (title, curves) in CHARTS.items():
             n = 1 + len(curves) + sum(c.baseline for c in curves)
             empty = tuple(np.zeros(2) for _ in range(n))
             self.handles[key] = server.gui.add_uplot(
-                data=empty, series=_series(curves, False), title=title, height=height,
+                data=empty, series=_series(curves), title=title, height=height,
                 scales={"x": up.Scale(time=False)}, legend=up.Legend(show=True, live=False),
             )
 
@@ -84,10 +84,6 @@ class LivePlots:
         """Draw ``rows`` (record columns ``columns``), thinned to MAX_POINTS."""
         if len(rows) < 2:
             return
-        if bool(baseline) != self._with_baseline:
-            self._with_baseline = bool(baseline)
-            for key, (_, curves) in CHARTS.items():
-                self.handles[key].series = _series(curves, self._with_baseline)
         stride = max(1, -(-len(rows) // MAX_POINTS))
         rows = rows[::stride]
         col = {c: i for i, c in enumerate(columns)}
