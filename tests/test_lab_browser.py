@@ -141,3 +141,63 @@ def test_target_slider_moves_arm_and_plot(browser, lab, tmp_path):
     page.screenshot(path=str(out))
     assert out.stat().st_size > 10_000
     page.close()
+
+
+def test_presets_files_and_refusals_in_the_browser(browser, lab, tmp_path):
+    """The Presets tab from the browser: pick a preset, download the run, upload a bad file."""
+    import csv
+    import json
+
+    page = browser.new_page(viewport={"width": 1600, "height": 950})
+    page.goto(lab.url)
+    page.get_by_text("Target angle (deg)").first.wait_for(timeout=30_000)
+    page.get_by_role("tab", name="Presets").click()
+
+    try:
+        from armlab.presets import PRESETS
+    except ImportError:
+        PRESETS = {}
+    if PRESETS:
+        name = list(PRESETS)[-1]
+        page.get_by_role("combobox", name="Preset").click()
+        page.get_by_role("option", name=name, exact=True).click()
+        expected = {**lab.loop.status().values, **PRESETS[name].values}
+        assert lab.loop.wait_for(lambda s: all(s.values[k] == v for k, v in PRESETS[name].values.items()), 10)
+        assert _until(lambda: all(lab.controls.params[k].value == expected[k] for k in PRESETS[name].values))
+
+    lab.loop.run_trial(1.0)
+    assert lab.loop.wait_for(lambda s: s.whole_run, 30)
+    with page.expect_download(timeout=20_000) as dl:
+        page.get_by_text("Download run (CSV)").click()
+    path = tmp_path / "run.csv"
+    dl.value.save_as(path)
+    rows = list(csv.reader(path.open()))
+    columns, data = lab.loop.run_table()
+    assert rows[0] == columns and len(rows) == len(data) + 1
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"target_deg": 500, "bogus": 1}))
+    before = dict(lab.loop.status().values)
+    with page.expect_file_chooser(timeout=10_000) as chooser:
+        page.get_by_text("Upload parameters (JSON)").click()
+    chooser.value.set_files(str(bad))
+    page.get_by_text("bad.json refused").first.wait_for(timeout=10_000)
+    message = page.get_by_text("bogus").first.inner_text()
+    assert "target_deg" in message and "bogus" in message
+    lab.loop.flush()
+    assert lab.loop.status().values == before  # the current setting is kept
+
+    # round trip: download the parameters, change one, upload them back
+    with page.expect_download(timeout=20_000) as dl:
+        page.get_by_text("Download parameters (JSON)").click()
+    doc = json.loads(open(dl.value.path()).read())
+    assert doc["values"] == before and doc["controller"] == lab.loop.status().controller
+    doc["values"]["target_deg"] = 50.0
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(doc))
+    with page.expect_file_chooser(timeout=10_000) as chooser:
+        page.get_by_text("Upload parameters (JSON)").click()
+    chooser.value.set_files(str(good))
+    assert lab.loop.wait_for(lambda s: s.values["target_deg"] == 50.0, 10)
+    assert _until(lambda: lab.controls.params["target_deg"].value == 50.0)
+    page.close()

@@ -239,12 +239,14 @@ class LabControls:
 
     def _download_csv(self, event) -> None:
         columns, rows = self.loop.run_table()
-        event.client.send_file_download("armlab-run.csv", exchange.run_csv(columns, rows).encode())
+        event.client.send_file_download("armlab-run.csv", exchange.run_csv(columns, rows).encode(),
+                                        save_immediately=True)
 
     def _download_json(self, event) -> None:
         s = self.loop.status()
         event.client.send_file_download("armlab-params.json",
-                                        exchange.params_json(s.values, s.controller).encode())
+                                        exchange.params_json(s.values, s.controller).encode(),
+                                        save_immediately=True)
 
     def _upload(self, event) -> None:
         file = event.target.value
