@@ -112,7 +112,9 @@ class LabApp:
                     self._draw_plots(status)
                 if n % TEXT_EVERY == 0:
                     self.controls.sync(status)
-                    self.metrics_md.content = format_metrics(self.loop.step_metrics())
+                    metrics = format_metrics(self.loop.step_metrics())
+                    if metrics != self.metrics_md.content:
+                        self.metrics_md.content = metrics
                     for ev in self.loop.pop_events():
                         self.controls.notify_all(ev.title, ev.message, ev.kind)
             except Exception as exc:  # a drawing problem must not stop the lab

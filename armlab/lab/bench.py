@@ -101,6 +101,7 @@ def lab_bench(seconds: float = 3.0, speeds: tuple[float, ...] = (1.0, 2.0, 5.0, 
                 per_speed[speed] = m
             loop.set_speed(1.0)
             latency = _param_latency_ms(loop)
+            capacity = _full_speed(loop)
             browser_fps = None
             if page is not None:
                 browser_fps = page.evaluate(
@@ -123,12 +124,22 @@ def lab_bench(seconds: float = 3.0, speeds: tuple[float, ...] = (1.0, 2.0, 5.0, 
         "plot_updates_per_s": round(at1["plot_updates_per_s"], 1),
         "server_cpu_share_x1": round(at1["cpu_share"], 3),
         "browser_render_fps": round(browser_fps, 1) if browser_fps else None,
+        "full_speed_trial_x": round(capacity, 1),
         "param_latency_ms_median": round(statistics.median(latency), 2),
         "param_latency_ms_p95": round(sorted(latency)[int(0.95 * (len(latency) - 1))], 2),
         "param_latency_ms_max": round(max(latency), 2),
         "per_speed": {f"x{s:g}": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in m.items()}
                       for s, m in per_speed.items()},
     }
+
+
+def _full_speed(loop, seconds: float = 5.0) -> float:
+    """Simulated seconds per wall second of Run trial (no pacing): the loop's headroom."""
+    loop.flush()
+    t0 = time.perf_counter()
+    loop.run_trial(seconds)
+    loop.flush(timeout=120.0)
+    return seconds / (time.perf_counter() - t0)
 
 
 @contextmanager
@@ -140,7 +151,8 @@ def format_lab_bench(r: dict) -> str:
     lines = [
         f"lab bench ({r['client']}, {r['clients_connected']} client(s), controller {r['controller']})",
         f"  real-time factor at x1       {r['realtime_factor_x1']:.4f}  (target >= 0.99)",
-        f"  highest speed keeping pace   x{r['highest_speed_keeping_pace']}",
+        f"  highest speed keeping pace   x{r['highest_speed_keeping_pace']} (the slider's maximum is x10)",
+        f"  Run trial (unpaced)          x{r['full_speed_trial_x']} real time",
         f"  scene frames/s               {r['scene_frames_per_s']}",
         f"  plot updates/s               {r['plot_updates_per_s']}",
         f"  server CPU share at x1       {100 * r['server_cpu_share_x1']:.1f} % of one core",

@@ -142,7 +142,8 @@ class LabControls:
 
     def _build_controller(self, current: str) -> None:
         gui = self.server.gui
-        self.controller = gui.add_dropdown("Controller", tuple(CONTROLLERS), initial_value=current)
+        self.controller = gui.add_dropdown("Controller", tuple(CONTROLLERS), initial_value=current,
+                                           hint="switching restarts the run from the initial angle")
         self.summary_md = gui.add_markdown("")
         self.controller.on_update(lambda e: self._on_controller(e))
         self._build_groups("controller")
@@ -260,9 +261,12 @@ class LabControls:
 
     # --- keeping in step with the loop (the app's pump thread) ----------------------------------------
     def sync(self, status: LabStatus) -> None:
-        self.status_md.content = status_text(status)
-        self.play_btn.label = "Pause" if status.playing else "Play"
-        self.play_btn.icon = viser.Icon.PLAYER_PAUSE if status.playing else viser.Icon.PLAYER_PLAY
+        text = status_text(status)
+        if text != self.status_md.content:  # unchanged text is not resent
+            self.status_md.content = text
+        if (self.play_btn.label == "Pause") != status.playing:
+            self.play_btn.label = "Pause" if status.playing else "Play"
+            self.play_btn.icon = viser.Icon.PLAYER_PAUSE if status.playing else viser.Icon.PLAYER_PLAY
         if status.setting != self._setting:  # a preset or upload replaced everything
             self._setting = status.setting
             with self._lock:
