@@ -306,7 +306,8 @@ def status_text(s: LabStatus) -> str:
     if s.pulse_active:
         text += " · push!"
     if s.paused_reason:
-        text += f"\n\n⚠ **Paused:** {s.paused_reason} — press **Reset**."
+        why = "Diverged" if s.diverged else "Stopped"
+        text += f"\n\n⚠ **{why}:** {s.paused_reason} — press **Reset**."
     return text
 
 
