@@ -48,8 +48,9 @@ def param_label(p: P.Param) -> str:
             if text.endswith(suffix):
                 text = text[: -len(suffix)]
                 break
-        text = text.replace(".", " ").replace("_", " ")
-        text = text[:1].upper() + text[1:]
+        if not ("_" in text and len(text) <= 5):  # a short name is a symbol (k_l, e_fix): keep it
+            text = text.replace(".", " ").replace("_", " ")
+            text = text[:1].upper() + text[1:]
     return text if p.unit == "-" else f"{text} ({p.unit})"
 
 
