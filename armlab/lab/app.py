@@ -43,6 +43,16 @@ def format_metrics(m: dict | None) -> str:
     )
 
 
+def _sweep_panel(server: viser.ViserServer, loop: LabLoop, panel):
+    """The Sweep tab beside the plots, when this build has it (``armlab.lab.sweep_tab``)."""
+    try:
+        from .sweep_tab import SweepPanel
+    except ImportError:
+        return None
+    with panel.add_tab("Sweep", viser.Icon.GRID_DOTS):
+        return SweepPanel(server, loop)
+
+
 class LabApp:
     """One lab server. ``start()`` then ``url``; ``stop()`` ends every thread it started."""
 
@@ -54,6 +64,7 @@ class LabApp:
             self.server.gui.configure_theme(control_width="large", show_share_button=False,
                                             brand_color=(217, 72, 15))
             self.server.gui.main_panel.dock_right()
+            self.server.gui.main_panel.set_width(400)  # the tab strip fits on one line
             model, index = load_model(model_path)  # the scene's own copy: kinematics only
             self.scene = MujocoScene(self.server, model, index)
             self.server.gui.add_markdown("**armlab** · a muscle-driven elbow")
@@ -62,6 +73,7 @@ class LabApp:
             with panel.add_tab("Plots", viser.Icon.CHART_LINE):
                 self.metrics_md = self.server.gui.add_markdown(format_metrics(None))
                 self.plots = LivePlots(self.server)
+            self.sweep = _sweep_panel(self.server, self.loop, panel)
             panel.dock_left()
             panel.set_width(520)
         except BaseException:  # don't leave a listening server behind a failed start
@@ -93,6 +105,8 @@ class LabApp:
         self._stop.set()
         if self._pump.is_alive():
             self._pump.join(5.0)
+        if self.sweep is not None:
+            self.sweep.close()
         self.loop.stop()
         self.server.stop()
 
@@ -115,6 +129,8 @@ class LabApp:
                     metrics = format_metrics(self.loop.step_metrics())
                     if metrics != self.metrics_md.content:
                         self.metrics_md.content = metrics
+                    if self.sweep is not None:
+                        self.sweep.sync()
                     for ev in self.loop.pop_events():
                         self.controls.notify_all(ev.title, ev.message, ev.kind)
             except Exception as exc:  # a drawing problem must not stop the lab
