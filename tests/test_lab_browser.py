@@ -84,8 +84,11 @@ def test_target_slider_moves_arm_and_plot(browser, lab, tmp_path):
     page.goto(lab.url)
     # the controls appear
     page.get_by_text("Target angle (deg)").first.wait_for(timeout=30_000)
-    for text in ("Play", "Run trial", "Controller", "Elbow angle (deg)"):
-        page.get_by_text(text).first.wait_for(timeout=10_000)
+    page.get_by_role("button", name="Play").wait_for(timeout=10_000)
+    for tab in ("Run", "Controller", "Arm", "Presets", "Help"):
+        page.get_by_role("tab", name=tab).wait_for(timeout=10_000)
+    for text in ("Run trial", "Speed (× real time)", "Elbow angle (deg)", "Tendon force (N)"):
+        page.get_by_text(text, exact=True).first.wait_for(timeout=10_000)
     assert _until(lambda: _pose(page, FOREARM) is not None), "the arm is not in the browser's scene"
 
     lab.loop.play()
