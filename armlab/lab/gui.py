@@ -306,6 +306,8 @@ def status_text(s: LabStatus) -> str:
             f" → target {s.target_deg:.1f}° · `{s.controller}`")
     if s.pulse_active:
         text += " · push!"
+    if s.playing and math.isfinite(s.achieved_speed) and s.achieved_speed < 0.95 * s.speed:
+        text += f" · the CPU keeps up with ×{s.achieved_speed:.2f} only"
     if s.paused_reason:
         why = "Diverged" if s.diverged else "Stopped"
         text += f"\n\n⚠ **{why}:** {s.paused_reason} — press **Reset**."
