@@ -100,14 +100,22 @@ class ArmSim:
         """Apply plant and muscle parameters; the state is kept (call reset for a new trial)."""
         self.values = dict(values)
         apply_plant_params(self.model, self.index, self.values)
+        old = getattr(self, "muscles", None)
         self.muscles = muscle_models(self.values)
         self._tendon_ids = self.index.tendons
         self._act_ids = self.index.actuators
         self._ten_j_index = tuple(self._jacobian_entry(t) for t in self._tendon_ids)
         if hasattr(self, "lm"):  # mid-run change: keep the state, recompute what depends on it
             mujoco.mj_forward(self.model, self.data)
-            self.lm = [max(l, m.min_fiber_length) for l, m in zip(self.lm, self.muscles)]
-            self._evaluate()
+            try:
+                for i, (m, lmt) in enumerate(zip(self.muscles, self._lmt())):
+                    # A fiber of another muscle's length means nothing to this one (16 L0 after
+                    # L0 drops to 1 cm): a changed muscle starts from rest at the current pose.
+                    if old is None or m.params != old[i].params:
+                        self.lm[i] = m.static_fiber_length(self.act[i], lmt)
+                self._evaluate()
+            except (OverflowError, ValueError, ZeroDivisionError) as exc:
+                self._diverge(f"muscle model failed with the new parameters: {exc}")
 
     # --- trial ---------------------------------------------------------------------------------
     def reset(self, initial_deg: float | None = None, activation: tuple[float, float] | None = None) -> None:
@@ -120,11 +128,16 @@ class ArmSim:
         a = activation or (MIN_ACTIVATION, MIN_ACTIVATION)
         self.act = [max(MIN_ACTIVATION, min(1.0, x)) for x in a]
         lmt = self._lmt()
-        self.lm = [m.static_fiber_length(ai, l) for m, ai, l in zip(self.muscles, self.act, lmt)]
         self.u = list(self.act)
         self.diverged = False
         self.message = ""
-        self._evaluate()
+        try:
+            self.lm = [m.static_fiber_length(ai, l) for m, ai, l in zip(self.muscles, self.act, lmt)]
+            self._evaluate()
+        except (OverflowError, ValueError, ZeroDivisionError) as exc:
+            self.lm = [m.min_fiber_length for m in self.muscles]
+            self._eval_f = self._eval_e = (math.nan,) * 5
+            self._diverge(f"muscle model cannot start from rest here: {exc}")
 
     def _lmt(self) -> tuple[float, float]:
         # float(): numpy scalars would slow every later scalar operation on them

@@ -129,3 +129,38 @@ def test_stretched_antagonist_at_minimum_activation_does_not_chatter(u_flexor):
     reversals = int(np.sum(np.sign(d[1:]) != np.sign(d[:-1])))
     assert reversals < 0.01 * len(d)
     assert trial.final_angle_deg > 120.0  # nothing holds the arm back from full flexion
+
+
+def _extreme_values():
+    for p in P.PARAMS:
+        for v in (p.lo, p.hi):
+            yield p.name, v
+
+
+@pytest.mark.parametrize("name, value", list(_extreme_values()))
+def test_any_allowed_value_mid_run_simulates_or_diverges_with_a_message(name, value):
+    s = ArmSim()
+    s.reset(75, (0.25, 0.1))
+    for _ in range(50):
+        s.step(0.25, 0.1)
+    s.configure(P.resolve({name: value}))
+    for _ in range(300):
+        if not s.step(0.3, 0.1):
+            break
+    assert s.diverged == bool(s.message)
+    snap = s.snapshot()
+    if not s.diverged:
+        assert all(math.isfinite(x) for x in snap.row())
+
+
+def test_changed_muscle_restarts_its_fiber_at_rest():
+    s = ArmSim()
+    s.reset(75, (0.25, 0.1))
+    for _ in range(50):
+        s.step(0.25, 0.1)
+    s.configure(P.resolve({"extensor.optimal_fiber_length": 0.01}))
+    assert not s.diverged
+    m = s.muscles[1]
+    assert s.lm[1] < 3 * m.l0  # not the old muscle's 16 L0
+    # at rest: the fiber neither shortens nor lengthens (brentq's length tolerance sets the floor)
+    assert abs(s.snapshot().fiber_velocity_norm[1]) < 1e-6
