@@ -9,7 +9,7 @@ from scipy.optimize import brentq
 from armlab import params as P
 from armlab.controllers import CONTROLLERS, make_controller
 from armlab.controllers.epc import EquilibriumPredictor, plant_values, solve_equilibrium
-from armlab.sim import Snapshot
+from armlab.sim import ArmSim, Snapshot
 from armlab.trial import run_trial
 
 EVERY = 10  # record every 10 ms: enough for end states and switch times
@@ -182,3 +182,41 @@ def test_predictor_knows_the_payload_but_not_the_unknown_one():
     assert solve_equilibrium(values(payload_kg=0.5)).activation[0] > base + 0.05
     # a predictor that believes the muscles 10% stronger asks for less activation
     assert solve_equilibrium(values(model_error__strength_pct=10.0)).activation[0] < base
+
+
+# --- a new target mid-run -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["epc", "epc-gsc", "fepc", "fepc-gsc", "fepc-freeze-gsc", "fepc-then-gsc"])
+def test_set_target_equals_a_fresh_solve_at_the_new_target(name):
+    from armlab.controllers import make_controller
+
+    moved, fresh = make_controller(name), make_controller(name)
+    moved.reset(values())
+    moved.set_target(40.0)
+    fresh.reset(values(target_deg=40.0))
+    assert moved.feedforward == pytest.approx(fresh.feedforward, abs=1e-12)
+    assert moved.target == pytest.approx(math.radians(40.0))
+    if hasattr(fresh, "length_ref"):
+        assert moved.length_ref == pytest.approx(fresh.length_ref, abs=1e-12)
+
+
+def test_set_target_keeps_gsc_integrator_and_restarts_schemes():
+    from armlab.controllers import make_controller
+
+    v = values()
+    sim = ArmSim(v)
+    gsc, scheme = make_controller("epc-gsc"), make_controller("fepc-freeze-gsc")
+    for c in (gsc, scheme):
+        c.reset(v)
+    sim.reset(v["initial_deg"])
+    for _ in range(4000):  # long enough for the scheme to switch and the integrator to act
+        snap = sim.snapshot()
+        scheme.compute(snap)
+        sim.step(*gsc.compute(snap))
+    assert scheme.segment == 1 and gsc.pid.integral != 0.0
+    learnt = gsc.pid.integral
+    gsc.set_target(76.0)
+    scheme.set_target(76.0)
+    assert gsc.pid.integral == pytest.approx(learnt)
+    assert scheme.segment == 0 and math.isnan(scheme.switch_time)

@@ -14,7 +14,8 @@ class Controller(ABC):
 
     ``groups`` names the parameter groups (see ``armlab.params``) this controller reads, so the
     lab shows only those. A controller keeps its own model of the plant if it needs one; it never
-    touches the simulation's MuJoCo data.
+    touches the simulation's MuJoCo data. One that can take a new target mid-run without starting
+    over (the lab's step and sine programs) also defines ``set_target(target_deg)``.
     """
 
     name: ClassVar[str]

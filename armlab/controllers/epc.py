@@ -145,7 +145,16 @@ class EpcController(Controller):
     summary = "equilibrium-point feedforward: a step to the predicted (a*, a_ant)"
 
     def reset(self, values, model_path=None):
-        self.eq = solve_equilibrium(values, model_path)
+        self.a_ant = values["antagonist_activation"]
+        self.predictor = EquilibriumPredictor(predictor_values(values), model_path)
+        self._solve(values["target_deg"])
+
+    def set_target(self, target_deg: float) -> None:
+        """A new target mid-run: solve again with the same predictor (no model reload)."""
+        self._solve(target_deg)
+
+    def _solve(self, target_deg: float) -> None:
+        self.eq = self.predictor.solve(math.radians(target_deg), self.a_ant)
         self.target = self.eq.target_rad
         self.feedforward = self.eq.activation
         self.u = self.feedforward

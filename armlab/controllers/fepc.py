@@ -26,6 +26,10 @@ class FepcController(EpcController):
         self.length_ref = self.eq.fiber_length_norm
         self.reflex = (0.0, 0.0)
 
+    def set_target(self, target_deg):
+        super().set_target(target_deg)
+        self.length_ref = self.eq.fiber_length_norm
+
     def feedback(self, snap) -> tuple[float, float]:
         """FEPC's (flexor, extensor) additions to the feedforward, from the measured fibers."""
         ln, vn, ref = snap.fiber_length_norm, snap.fiber_velocity_norm, self.length_ref
@@ -54,6 +58,11 @@ class FepcGscController(FepcController):
         super().reset(values, model_path)
         self.pid = GainScheduledPid(Schedule.from_values(values), self.feedforward[0])
         self.clock = PidClock(self.target)
+
+    def set_target(self, target_deg):
+        super().set_target(target_deg)
+        self.clock.target = self.target
+        self.pid.set_feedforward(self.feedforward[0])
 
     def compute(self, snap):
         e, e_dot, dt = self.clock(snap)

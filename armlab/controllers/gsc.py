@@ -62,9 +62,14 @@ class GainScheduledPid:
 
     def __init__(self, schedule: Schedule, feedforward: float):
         self.schedule = schedule
-        # Anti-windup: the integral alone never pushes the output past [0.01, 1].
-        self.i_bounds = (MIN_ACTIVATION - feedforward, 1.0 - feedforward)
+        self.set_feedforward(feedforward)
         self.reset()
+
+    def set_feedforward(self, feedforward: float) -> None:
+        """Anti-windup: the integral alone never pushes the output past [0.01, 1]."""
+        self.i_bounds = (MIN_ACTIVATION - feedforward, 1.0 - feedforward)
+        if hasattr(self, "integral"):
+            self.integral = min(self.i_bounds[1], max(self.i_bounds[0], self.integral))
 
     def reset(self) -> None:
         self.integral = 0.0  # activation; accumulates G·Ki·e·dt so a band switch does not jump
@@ -129,6 +134,13 @@ class EpcGscController(EpcController):
         super().reset(values, model_path)
         self.pid = GainScheduledPid(Schedule.from_values(values), self.feedforward[0])
         self.clock = PidClock(self.target)
+
+    def set_target(self, target_deg):
+        """New feedforward for the new target; the integrator keeps what it has learnt of the
+        model's error, so a slowly moving target is tracked without restarting it."""
+        super().set_target(target_deg)
+        self.clock.target = self.target
+        self.pid.set_feedforward(self.feedforward[0])
 
     def compute(self, snap):
         e, e_dot, dt = self.clock(snap)

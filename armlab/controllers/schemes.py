@@ -23,6 +23,14 @@ class _Segmented(FepcController):
         self.segment = 0
         self.switch_time = math.nan
 
+    def set_target(self, target_deg):
+        """A new target is a new step: back to FEPC alone until the switch condition holds."""
+        super().set_target(target_deg)
+        self.clock.target = self.target
+        self.pid = GainScheduledPid(self.schedule, self.feedforward[0])
+        self.segment = 0
+        self.switch_time = math.nan
+
     def switch(self, snap) -> None:
         self.segment = 1
         self.switch_time = snap.time
@@ -71,6 +79,10 @@ class FepcThenGsc(_Segmented):
         self.still_time = values["scheme.still_time_s"]
         self.still_since: float | None = None
         self.moved = False
+
+    def set_target(self, target_deg):
+        super().set_target(target_deg)
+        self.still_since, self.moved = None, False
 
     def compute(self, snap):
         e, e_dot, dt = self.clock(snap)
