@@ -224,7 +224,8 @@ def run_bench(args) -> int:
     for name, us in result.get("loop_us", {}).items():
         print(f"full loop, {name:<17} : {us:8.2f} us/step  ({us / result['native_us']:.2f}x native)")
     if "lab" in result:
-        for k, v in result["lab"].items():
-            print(f"lab {k:<24}: {v}")
+        from .lab.bench import format_lab_bench
+
+        print(format_lab_bench(result["lab"]))
     print(f"(median of {result['rounds']} interleaved blocks of {result['steps_per_block']} steps)")
     return 0
