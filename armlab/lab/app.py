@@ -1,13 +1,15 @@
 """The lab server: a viser page showing the arm (centre), plots (left) and controls (right).
 
-:class:`LabApp` wires a :class:`LabLoop` to the scene, plots and controls. A pump thread reads
-the loop's published status and redraws: the scene at 40 Hz, plots at 13 Hz, text at 5 Hz.
-It never touches the simulation — only snapshots and the run record.
+Two modes. ``shared``: one :class:`LabSession` on the server's GUI and scene — every browser
+sees and controls the same arm. ``sandbox``: a session per browser tab, built on that client's
+GUI and scene when it connects and freed when it disconnects; past ``max_sessions`` a tab gets
+a "lab is full" message instead. One pump thread redraws every session from its loop's
+published status: the scene at 40 Hz, plots at 13 Hz, text at 5 Hz. It never touches the
+simulation — only snapshots and the run record.
 """
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from pathlib import Path
@@ -15,75 +17,98 @@ from pathlib import Path
 import viser
 
 from ..plant import load_model
-from .gui import LabControls
 from .loop import LabLoop
-from .plots import LivePlots
-from .scene import MujocoScene
+from .session import LIVE_WINDOW_S, LabSession, format_metrics  # noqa: F401  (re-exported)
 
 SCENE_HZ = 40.0  # aim above the 30 Hz promise: a busy machine delays some frames
 PLOT_EVERY = 3  # scene frames per plot update (13 Hz)
 TEXT_EVERY = 8  # scene frames per status/metrics text update (5 Hz)
-LIVE_WINDOW_S = 10.0  # rolling plot window while the arm runs live
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
+MODES = ("shared", "sandbox")
+MAX_SESSIONS = 40
 
 
-def format_metrics(m: dict | None) -> str:
-    if m is None:
-        return "*Step-response metrics appear once the arm answers a step (not for the sine program).*"
-
-    def f(key, unit="", digits=2):
-        v = m.get(key)
-        return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}{unit}"
-
-    return (
-        "| rise 10–90 % | settle 2 % | settle ±0.5° | overshoot | oscillations | steady error |\n"
-        "|---|---|---|---|---|---|\n"
-        f"| {f('rise_time_s', ' s')} | {f('settling_time_s', ' s')} | {f('settling_time_abs_s', ' s')} "
-        f"| {f('overshoot_pct', ' %', 1)} | {m.get('oscillations', '—')} | {f('steady_state_error_deg', '°')} |"
-    )
-
-
-def _sweep_panel(server: viser.ViserServer, loop: LabLoop, panel):
-    """The Sweep tab beside the plots, when this build has it (``armlab.lab.sweep_tab``)."""
-    try:
-        from .sweep_tab import SweepPanel
-    except ImportError:
-        return None
-    with panel.add_tab("Sweep", viser.Icon.GRID_DOTS):
-        return SweepPanel(server, loop)
+def full_message(limit: int) -> str:
+    return (f"**The lab is full ({limit} sessions).** Every student's arm runs on this one machine, "
+            "and one more would slow everyone down. Ask the teacher, or try again when someone "
+            "closes their tab.")
 
 
 class LabApp:
     """One lab server. ``start()`` then ``url``; ``stop()`` ends every thread it started."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, values: dict | None = None,
-                 controller: str = "constant", model_path: str | Path | None = None):
-        self.loop = LabLoop(values, controller, model_path)
+                 controller: str = "constant", model_path: str | Path | None = None,
+                 mode: str = "shared", max_sessions: int = MAX_SESSIONS):
+        if mode not in MODES:
+            raise ValueError(f"unknown mode '{mode}'; choose from {', '.join(MODES)}")
+        if max_sessions < 1:
+            raise ValueError("max_sessions must be at least 1")
+        self.mode, self.max_sessions = mode, int(max_sessions)
+        self._defaults = (values, controller, model_path)
+        self.refused = 0  # tabs turned away because the lab was full
+        self._lock = threading.Lock()
+        self._sessions: dict[int, LabSession] = {}  # client id (or -1: shared) → session
+        self._building: set[int] = set()  # client ids whose session is being built
+        self._gone: set[int] = set()  # clients that left while their session was being built
+        self.shared: LabSession | None = None
+        loop = LabLoop(values, controller, model_path) if mode == "shared" else None
         self.server = viser.ViserServer(host=host, port=port, label="armlab", verbose=False)
         try:
             self.server.gui.configure_theme(control_width="large", show_share_button=False,
                                             brand_color=(217, 72, 15))
             self.server.gui.main_panel.dock_right()
             self.server.gui.main_panel.set_width(400)  # the tab strip fits on one line
-            model, index = load_model(model_path)  # the scene's own copy: kinematics only
-            self.scene = MujocoScene(self.server, model, index)
-            self.server.gui.add_markdown("**armlab** · a muscle-driven elbow")
-            self.controls = LabControls(self.server, self.loop, STATIC_DIR)
-            panel = self.server.gui.add_panel()
-            with panel.add_tab("Plots", viser.Icon.CHART_LINE):
-                self.metrics_md = self.server.gui.add_markdown(format_metrics(None))
-                self.plots = LivePlots(self.server)
-            self.sweep = _sweep_panel(self.server, self.loop, panel)
-            panel.dock_left()
-            panel.set_width(520)
+            self.model, self.index = load_model(model_path)  # the scenes' own copy: kinematics only
+            if mode == "shared":
+                self.shared = LabSession(self.server, loop, self.model, self.index, STATIC_DIR)
+                self._sessions[-1] = self.shared
+            else:
+                self.server.on_client_connect(self._on_connect)
+                self.server.on_client_disconnect(self._on_disconnect)
         except BaseException:  # don't leave a listening server behind a failed start
             self.server.stop()
             raise
-        self.frames = 0  # scene frames sent
-        self.plot_updates = 0
         self._stop = threading.Event()
         self._pump = threading.Thread(target=self._run, name="armlab-pump", daemon=True)
-        self._drawn = (-1, -1, None)  # (status version, record length, baseline) last plotted
+
+    # --- shared mode's one session (what tests and the bench read) ----------------------------------
+    @property
+    def loop(self) -> LabLoop | None:
+        return self.shared.loop if self.shared else None
+
+    @property
+    def controls(self):
+        return self.shared.controls if self.shared else None
+
+    @property
+    def plots(self):
+        return self.shared.plots if self.shared else None
+
+    @property
+    def scene(self):
+        return self.shared.scene if self.shared else None
+
+    @property
+    def metrics_md(self):
+        return self.shared.metrics_md if self.shared else None
+
+    @property
+    def sweep(self):
+        return self.shared.sweep if self.shared else None
+
+    @property
+    def frames(self) -> int:
+        return sum(s.frames for s in self.sessions().values())
+
+    @property
+    def plot_updates(self) -> int:
+        return sum(s.plot_updates for s in self.sessions().values())
+
+    def sessions(self) -> dict[int, LabSession]:
+        """A copy of the live sessions: client id → session (shared mode: one, under id -1)."""
+        with self._lock:
+            return dict(self._sessions)
 
     @property
     def port(self) -> int:
@@ -96,66 +121,84 @@ class LabApp:
         return f"http://{shown}:{self.port}"
 
     def start(self) -> "LabApp":
-        self.loop.start()
+        if self.shared is not None:
+            self.shared.loop.start()
         self._pump.start()
         return self
 
     def stop(self) -> None:
-        """Stop the pump, the simulation and the server; safe to call twice."""
+        """Stop the pump, every simulation and the server; safe to call twice."""
         self._stop.set()
         if self._pump.is_alive():
             self._pump.join(5.0)
-        if self.sweep is not None:
-            self.sweep.close()
-        self.loop.stop()
+        with self._lock:
+            sessions = list(self._sessions.values())
+            self._sessions.clear()
+        for s in sessions:
+            s.close()
         self.server.stop()
+
+    # --- sandbox mode: a session per tab --------------------------------------------------------------
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        cid = client.client_id
+        with self._lock:
+            full = len(self._sessions) + len(self._building) >= self.max_sessions
+            if full:
+                self.refused += 1
+            else:
+                self._building.add(cid)
+        if full:
+            with client.gui.add_modal("The lab is full"):
+                client.gui.add_markdown(full_message(self.max_sessions))
+            return
+        session = None
+        try:
+            values, controller, model_path = self._defaults
+            loop = LabLoop(values, controller, model_path)
+            session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
+                                 camera=self.server.initial_camera)
+            loop.start()
+        except Exception as exc:  # one tab's failed build must not take the server down
+            print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}")
+        with self._lock:
+            self._building.discard(cid)
+            left = cid in self._gone or self._stop.is_set()
+            self._gone.discard(cid)
+            if session is not None and not left:
+                self._sessions[cid] = session
+        if session is not None and left:  # the tab closed while we built its page
+            session.close()
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        cid = client.client_id
+        with self._lock:
+            session = self._sessions.pop(cid, None)
+            if session is None and cid in self._building:
+                self._gone.add(cid)
+        if session is not None:
+            session.close()
 
     # --- the pump thread ---------------------------------------------------------------------------
     def _run(self) -> None:
         period = 1.0 / SCENE_HZ
         next_t = time.perf_counter()
-        last_version = -1
         n = 0
         while not self._stop.is_set():
-            try:
-                status = self.loop.status()
-                if status.version != last_version:
-                    last_version = status.version
-                    self._draw_scene(status)
-                if n % PLOT_EVERY == 0:
-                    self._draw_plots(status)
-                if n % TEXT_EVERY == 0:
-                    self.controls.sync(status)
-                    metrics = format_metrics(self.loop.step_metrics())
-                    if metrics != self.metrics_md.content:
-                        self.metrics_md.content = metrics
-                    if self.sweep is not None:
-                        self.sweep.sync()
-                    for ev in self.loop.pop_events():
-                        self.controls.notify_all(ev.title, ev.message, ev.kind)
-            except Exception as exc:  # a drawing problem must not stop the lab
-                print(f"armlab lab: redraw failed: {type(exc).__name__}: {exc}")
+            for session in self.sessions().values():
+                if session.closed:
+                    continue
+                try:
+                    session.draw_scene()
+                    if n % PLOT_EVERY == 0:
+                        session.draw_plots()
+                    if n % TEXT_EVERY == 0:
+                        session.draw_text()
+                except Exception as exc:  # a drawing problem (or a tab just gone) must not stop the lab
+                    if not session.closed:
+                        print(f"armlab lab: redraw failed: {type(exc).__name__}: {exc}")
             n += 1
             next_t += period
             delay = next_t - time.perf_counter()
             if delay < -period:  # fell behind (busy machine): skip, don't burst
                 next_t = time.perf_counter()
             self._stop.wait(max(delay, 0.0))
-
-    def _draw_scene(self, s) -> None:
-        v = s.values
-        payload = v.get("payload_kg", 0.0) + v.get("model_error.payload_kg", 0.0)
-        self.scene.update(s.snapshot.angle, math.radians(s.target_deg), s.snapshot.activation, payload > 0)
-        self.frames += 1
-
-    def _draw_plots(self, s) -> None:
-        baseline = self.loop.baseline()
-        key = (s.version, len(self.loop.record), id(baseline))
-        if key[1:] == self._drawn[1:]:
-            return  # nothing new to show
-        self._drawn = key
-        last = None if s.whole_run or s.trial_running else int(
-            LIVE_WINDOW_S / (self.loop.dt * self.loop.record_every)) + 1
-        columns, rows = self.loop.record.table(last)
-        self.plots.show(columns, rows, baseline)
-        self.plot_updates += 1

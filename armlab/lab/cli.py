@@ -28,6 +28,11 @@ def register_cli(subparsers) -> None:
     p.add_argument("--preset", help="start from a named parameter set (see `armlab presets`)")
     p.add_argument("--controller", help="start with this controller (default: the preset's, else constant)")
     p.add_argument("--model", help="MJCF path (default: models/elbow.xml)")
+    p.add_argument("--mode", choices=("shared", "sandbox"), default="shared",
+                   help="shared: one arm every browser sees and controls (default); "
+                        "sandbox: every browser tab its own arm, controls and plots")
+    p.add_argument("--max-sessions", type=int, default=40,
+                   help="sandbox mode: tabs served at once; the next one is told the lab is full (default 40)")
     p.set_defaults(func=cmd_serve, sets=[])
 
 
@@ -41,14 +46,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if controller not in CONTROLLERS:
         print(f"armlab: unknown controller '{controller}'; choose from {', '.join(CONTROLLERS)}", file=sys.stderr)
         return 2
+    if args.max_sessions < 1:
+        print("armlab: --max-sessions must be at least 1", file=sys.stderr)
+        return 2
     if not is_loopback(args.host):
-        print(f"armlab: warning: listening on {args.host}: anyone who can reach this machine can control the lab",
-              file=sys.stderr)
-    app = LabApp(host=args.host, port=args.port, values=values, controller=controller, model_path=args.model)
+        print(f"armlab: warning: listening on {args.host}: anyone who can reach this machine can "
+              f"{'open a session on' if args.mode == 'sandbox' else 'control'} the lab", file=sys.stderr)
+    app = LabApp(host=args.host, port=args.port, values=values, controller=controller, model_path=args.model,
+                 mode=args.mode, max_sessions=args.max_sessions)
     app.start()
     bound = app.server.get_host()
     where = f" (bound to {bound}:{app.port})" if bound not in ("127.0.0.1", "localhost") else ""
-    print(f"armlab lab: {app.url}{where}  (Ctrl-C to stop)", flush=True)
+    how = (f"sandbox: every tab its own arm, at most {app.max_sessions}" if args.mode == "sandbox"
+           else "shared: one arm for every browser")
+    print(f"armlab lab: {app.url}{where}  ({how}; Ctrl-C to stop)", flush=True)
     done = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:

@@ -77,7 +77,9 @@ def load_help(static_dir: Path) -> str:
 class LabControls:
     """Builds the control panel and keeps it in step with the loop."""
 
-    def __init__(self, server: viser.ViserServer, loop: LabLoop, static_dir: Path):
+    def __init__(self, server: viser.ViserServer | viser.ClientHandle, loop: LabLoop, static_dir: Path):
+        # ``server``: where the panel is built — the server's GUI (shared by every browser) or
+        # one client's (that tab only).
         self.server, self.loop = server, loop
         status = loop.status()
         self.shown: dict[str, float] = dict(status.values)  # what the sliders say
@@ -289,13 +291,20 @@ class LabControls:
 
     def notify_all(self, title: str, body: str, kind: str) -> None:
         color = {"error": "red", "warning": "yellow"}.get(kind, "blue")
-        for client in self.server.get_clients().values():
+        for client in audience(self.server):
             self._tell(client, title, body, color)
 
     @staticmethod
     def _tell(client, title: str, body: str, color: str) -> None:
         if client is not None:
             client.add_notification(title, body, color=color, auto_close_seconds=None if color == "red" else 6.0)
+
+
+def audience(target) -> list:
+    """The browser tabs that see ``target``: every client of a server, or the one client."""
+    if isinstance(target, viser.ViserServer):
+        return list(target.get_clients().values())
+    return [target]
 
 
 def status_text(s: LabStatus) -> str:

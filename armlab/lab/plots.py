@@ -70,7 +70,7 @@ class LivePlots:
     so a missing baseline is a copy of the live curve, hidden beneath it, rather than NaN.
     """
 
-    def __init__(self, server: viser.ViserServer, height: int = 170):
+    def __init__(self, server: viser.ViserServer | viser.ClientHandle, height: int = 170):
         self.handles: dict[str, viser.GuiUplotHandle] = {}
         for key, (title, curves) in CHARTS.items():
             n = 1 + len(curves) + sum(c.baseline for c in curves)

@@ -64,9 +64,13 @@ def _rgb(rgba: np.ndarray) -> tuple[int, int, int]:
 class MujocoScene:
     """Viser nodes mirroring one MuJoCo model; call :meth:`update` with the joint angle."""
 
-    def __init__(self, server: viser.ViserServer, model: mujoco.MjModel, index: PlantIndex,
-                 root: str = "/arm"):
+    def __init__(self, server: viser.ViserServer | viser.ClientHandle, model: mujoco.MjModel,
+                 index: PlantIndex, root: str = "/arm", camera=None):
+        # ``server`` is where the nodes go: the server (every browser) or one client (one tab).
+        # ``camera`` is the initial camera to aim (default: the server's own).
         self.server, self.model, self.index, self.root = server, model, index, root
+        self.camera = camera if camera is not None or not isinstance(server, viser.ViserServer) \
+            else server.initial_camera
         self.data = mujoco.MjData(model)
         self.ghost_data = mujoco.MjData(model)
         self.moving = [b for b in range(model.nbody) if self._moves(b)]
@@ -199,14 +203,16 @@ class MujocoScene:
         pts = np.concatenate([d.geom_xpos, np.asarray(swept)])
         centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
         radius = max(float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) / 2, 0.1)
-        cam = self.server.initial_camera
+        cam = self.camera
         if m.ncam:
             forward = -d.cam_xmat[0].reshape(3, 3)[:, 2]
         else:
             forward = np.array([-0.3, 1.0, -0.15]) / np.linalg.norm([-0.3, 1.0, -0.15])
         # 1.7: the view is usually narrower than tall, between the two panels
-        distance = 1.7 * radius / math.tan(0.5 * float(cam.fov))
-        cam.position, cam.look_at, cam.up = tuple(centre - distance * forward), tuple(centre), (0.0, 0.0, 1.0)
+        fov = float(cam.fov) if cam is not None else math.radians(50.0)
+        distance = 1.7 * radius / math.tan(0.5 * fov)
+        if cam is not None:
+            cam.position, cam.look_at, cam.up = tuple(centre - distance * forward), tuple(centre), (0.0, 0.0, 1.0)
         self._add_backdrop(centre, radius, centre - distance * forward)
 
     def _add_backdrop(self, centre: np.ndarray, radius: float, eye: np.ndarray) -> None:

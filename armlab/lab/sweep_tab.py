@@ -31,7 +31,7 @@ def _row_text(axes: list[Axis], metric: str, row: list) -> str:
 class SweepPanel:
     """Controls, progress and result of the lab's sweep, inside the current GUI container."""
 
-    def __init__(self, server: viser.ViserServer, loop: LabLoop):
+    def __init__(self, server: viser.ViserServer | viser.ClientHandle, loop: LabLoop):
         self.server, self.loop = server, loop
         self.runner = BackgroundSweep()
         self._shown_rows = -1

@@ -1,0 +1,122 @@
+"""One lab session: a simulation and the page that shows it (scene, plots, controls, metrics).
+
+A session is built on a *target*: the server (shared mode — every browser sees and controls the
+same arm) or one client (sandbox mode — that tab only). It owns its :class:`LabLoop`; ``draw_*``
+are called by the app's pump thread and read only snapshots and the run record.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import viser
+
+from .gui import LabControls, audience
+from .loop import LabLoop
+from .plots import LivePlots
+from .scene import MujocoScene
+
+LIVE_WINDOW_S = 10.0  # rolling plot window while the arm runs live
+
+
+def format_metrics(m: dict | None) -> str:
+    if m is None:
+        return "*Step-response metrics appear once the arm answers a step (not for the sine program).*"
+
+    def f(key, unit="", digits=2):
+        v = m.get(key)
+        return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}{unit}"
+
+    return (
+        "| rise 10–90 % | settle 2 % | settle ±0.5° | overshoot | oscillations | steady error |\n"
+        "|---|---|---|---|---|---|\n"
+        f"| {f('rise_time_s', ' s')} | {f('settling_time_s', ' s')} | {f('settling_time_abs_s', ' s')} "
+        f"| {f('overshoot_pct', ' %', 1)} | {m.get('oscillations', '—')} | {f('steady_state_error_deg', '°')} |"
+    )
+
+
+def _sweep_panel(target, loop: LabLoop, panel):
+    """The Sweep tab beside the plots, when this build has it (``armlab.lab.sweep_tab``)."""
+    try:
+        from .sweep_tab import SweepPanel
+    except ImportError:
+        return None
+    with panel.add_tab("Sweep", viser.Icon.GRID_DOTS):
+        return SweepPanel(target, loop)
+
+
+class LabSession:
+    """A loop and its page on ``target`` (a ViserServer or a ClientHandle); ``close()`` frees it."""
+
+    def __init__(self, target, loop: LabLoop, model, index, static_dir: Path, camera=None):
+        self.target, self.loop = target, loop
+        self.scene = MujocoScene(target, model, index, camera=camera)
+        gui = target.gui
+        gui.add_markdown("**armlab** · a muscle-driven elbow")
+        self.controls = LabControls(target, loop, static_dir)
+        panel = gui.add_panel()
+        with panel.add_tab("Plots", viser.Icon.CHART_LINE):
+            self.metrics_md = gui.add_markdown(format_metrics(None))
+            self.plots = LivePlots(target)
+        self.sweep = _sweep_panel(target, loop, panel)
+        panel.dock_left()
+        panel.set_width(520)
+        self.frames = 0  # scene frames sent
+        self.plot_updates = 0
+        self._last_version = -1
+        self._drawn = (-1, -1, None)  # (status version, record length, baseline) last plotted
+        self.closed = False
+
+    # --- the pump thread ---------------------------------------------------------------------------
+    def draw_scene(self) -> None:
+        """Send a scene frame if the simulation published something new since the last one."""
+        s = self.loop.status()
+        if s.version == self._last_version:
+            return
+        self._last_version = s.version
+        v = s.values
+        payload = v.get("payload_kg", 0.0) + v.get("model_error.payload_kg", 0.0)
+        self.scene.update(s.snapshot.angle, math.radians(s.target_deg), s.snapshot.activation, payload > 0)
+        self.frames += 1
+
+    def draw_plots(self) -> None:
+        s = self.loop.status()
+        baseline = self.loop.baseline()
+        key = (s.version, len(self.loop.record), id(baseline))
+        if key[1:] == self._drawn[1:]:
+            return  # nothing new to show
+        self._drawn = key
+        last = None if s.whole_run or s.trial_running else int(
+            LIVE_WINDOW_S / (self.loop.dt * self.loop.record_every)) + 1
+        columns, rows = self.loop.record.table(last)
+        self.plots.show(columns, rows, baseline)
+        self.plot_updates += 1
+
+    def draw_text(self) -> None:
+        """Status line, metrics, sweep progress and the loop's events (as notifications)."""
+        self.controls.sync(self.loop.status())
+        metrics = format_metrics(self.loop.step_metrics())
+        if metrics != self.metrics_md.content:
+            self.metrics_md.content = metrics
+        if self.sweep is not None:
+            self.sweep.sync()
+        for ev in self.loop.pop_events():
+            self.controls.notify_all(ev.title, ev.message, ev.kind)
+
+    def viewers(self) -> int:
+        return len(audience(self.target))
+
+    # --- lifecycle ---------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the simulation thread and the sweep; safe to call twice.
+
+        The page's handles die with a client's connection (viser drops a disconnected client's
+        GUI and scene); for a server target they stay until the server stops.
+        """
+        if self.closed:
+            return
+        self.closed = True
+        if self.sweep is not None:
+            self.sweep.close()
+        self.loop.stop()
