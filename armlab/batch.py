@@ -58,7 +58,8 @@ class BatchMuscles:
         dfpe = np.where(stretched, M.PE_SHAPE_KPE / M.PE_STRAIN_AT_F0 * e_pe / _E_KPE_M1, 0.0)
         v_norm, dv_df, dv_dafl = fiber_velocity_slopes(a, fl, ft / cos_a - fpe)
         w = lm * cos_a
-        df = -dft / (self.ls * cos_a * cos_a) - dfpe / self.l0 - np.where(capped, 0.0, ft * h * h / (w * w * w))
+        df = np.where(capped, -dft / self.ls,
+                      -dft / (self.ls * cos_a * cos_a) - ft * h * h / np.where(capped, 1.0, w * w * w)) - dfpe / self.l0
         dfl = -2.0 * (ln - 1.0) / M.FL_SHAPE_GAMMA * fl / self.l0
         dv_dlm = (dv_df * df + dv_dafl * a * dfl) * self.vmax_ms
         return ft * self.f0, v_norm * self.vmax_ms, alpha, lt, dv_dlm

@@ -99,17 +99,14 @@ def fiber_velocity_slopes(activation: float, f_l: float, f_active: float) -> tup
             b = afl + f_active / FV_AF
             db_df, db_dafl = 1.0 / FV_AF, 1.0
         else:
-            k = (2.0 + 2.0 / FV_AF) / (FV_FLEN - 1.0)
-            b = k * (afl * FV_FLEN - f_active)
-            db_df, db_dafl = -k, k * FV_FLEN
+            b = _FV_ECC * (afl * FV_FLEN - f_active)
+            db_df, db_dafl = -_FV_ECC, _FV_ECC * FV_FLEN
         v = scale * d / b
         return v, scale / b - v / b * db_df, -scale / b - v / b * db_dafl
     if f_active <= 0.0:
         f0, b, db = 0.0, afl, 1.0 / FV_AF
     else:
-        f0 = upper
-        b = (2.0 + 2.0 / FV_AF) * (afl * FV_FLEN - f0) / (FV_FLEN - 1.0)
-        db = -(2.0 + 2.0 / FV_AF) / (FV_FLEN - 1.0)
+        f0, b, db = upper, _FV_ECC * (afl * FV_FLEN - upper), -_FV_ECC
     v0 = scale * (f0 - afl) / b
     slope = scale / b - scale * (f0 - afl) / (b * b) * db
     # on both extrapolated lines v0 and slope·f0 do not depend on a·fL, and slope ∝ 1/(a·fL)
@@ -226,10 +223,11 @@ class MuscleModel:
             v = scale * (f0 - afl) / b + dv_df * (f - f0)
             dv_dafl = -dv_df * f / afl
         # ∂F/∂lM of the demanded active force, through the tendon, the pennation and fPE
-        df = -dft * self._inv_ls / (cos_a * cos_a) - dfpe * inv_l0
-        if not capped:
+        if capped:  # α fixed: lT moves by cos α per unit lM and fT/cos α by fT'/Ls
+            df = -dft * self._inv_ls - dfpe * inv_l0
+        else:
             w = lm * cos_a  # = sqrt(lM² − h²); d(lM cos α)/dlM = 1/cos α, d(1/cos α)/dlM = −h²/w³
-            df -= ft * self._h2 / (w * w * w)
+            df = -dft * self._inv_ls / (cos_a * cos_a) - ft * self._h2 / (w * w * w) - dfpe * inv_l0
         dfl = -2.0 / FL_SHAPE_GAMMA * x * fl * inv_l0
         vmax = self.vmax_ms
         return ft * self.f0, v * vmax, alpha, lt, (dv_df * df + dv_dafl * a * dfl) * vmax

@@ -81,3 +81,26 @@ def test_one_diverging_arm_leaves_the_others_running():
     assert "arm 1 diverged" in batch.message[1]
     assert batch.angle[0] == pytest.approx(ref.angle, abs=1e-12)
     assert batch.angle[2] == pytest.approx(ref.angle, abs=1e-12)
+
+
+def test_vectorised_muscle_math_equals_the_scalar_one():
+    """Random states, the pennation cap and slack tendons included, for both muscles."""
+    from armlab.batch import BatchMuscles
+    from armlab.plant import muscle_models
+
+    rng = np.random.default_rng(11)
+    values = _varied_values()
+    models = [muscle_models(v) for v in values]
+    batch = BatchMuscles(models)
+    for _ in range(50):
+        a = rng.uniform(0.01, 1.0, (len(values), 2))
+        frac = rng.uniform(0.0, 1.0, (len(values), 2))
+        lm = np.array([[m.min_fiber_length + f * (1.7 * m.l0 - m.min_fiber_length)
+                        for m, f in zip(pair, fr)] for pair, fr in zip(models, frac)])
+        lmt = lm + np.array([[m.ls for m in pair] for pair in models]) * rng.uniform(0.9, 1.06, lm.shape)
+        got = batch.evaluate(a, lm, lmt)
+        for i, pair in enumerate(models):
+            for j, m in enumerate(pair):
+                want = m.evaluate(a[i, j], lm[i, j], lmt[i, j])
+                for k in range(5):
+                    assert got[k][i, j] == pytest.approx(want[k], rel=1e-11, abs=1e-12), (k, i, j)

@@ -84,6 +84,35 @@ def test_force_velocity_monotonic_and_continuous_through_extrapolation(a):
     assert jumps.max() < 20 * np.median(jumps)  # no step at 0 or at 0.95·Flen·a·fL
 
 
+@pytest.mark.parametrize("a", [0.01, 0.2, 1.0])
+@pytest.mark.parametrize("fl", [0.3, 1.0])
+def test_force_velocity_extrapolation_is_tangent_at_both_ends(a, fl):
+    """The linear pieces continue the curve's slope at F = 0 and at 0.95·Flen·a·fL."""
+    for f0 in (0.0, M.FV_LINEAR_THRESHOLD * M.FV_FLEN * a * fl):
+        h = 1e-7 * a * fl
+        left = (M.fiber_velocity_norm(a, fl, f0) - M.fiber_velocity_norm(a, fl, f0 - h)) / h
+        right = (M.fiber_velocity_norm(a, fl, f0 + h) - M.fiber_velocity_norm(a, fl, f0)) / h
+        assert left == pytest.approx(right, rel=1e-4)
+        v, dv_df, _ = M.fiber_velocity_slopes(a, fl, f0 + 2 * h)
+        assert dv_df == pytest.approx(right, rel=1e-4)
+
+
+def test_fiber_velocity_slopes_match_differences():
+    rng = np.random.default_rng(5)
+    for _ in range(500):
+        a, fl = rng.uniform(0.01, 1), rng.uniform(0.1, 1)
+        f = a * fl * rng.uniform(-0.5, 1.6)
+        v, dv_df, dv_dafl = M.fiber_velocity_slopes(a, fl, f)
+        h = 1e-7 * a * fl
+        fd_f = (M.fiber_velocity_norm(a, fl, f + h) - M.fiber_velocity_norm(a, fl, f - h)) / (2 * h)
+        hf = 1e-7 * fl  # vary a·fL through fL, activation (and so the 0.25 + 0.75a scale) fixed
+        fd_afl = (M.fiber_velocity_norm(a, fl + hf, f) - M.fiber_velocity_norm(a, fl - hf, f)) / (2 * a * hf)
+        kinks = (0.0, a * fl, M.FV_LINEAR_THRESHOLD * M.FV_FLEN * a * fl)
+        if min(abs(f - k) for k in kinks) > 1e-4 * a * fl:
+            assert dv_df == pytest.approx(fd_f, rel=1e-4)
+            assert dv_dafl == pytest.approx(fd_afl, rel=1e-4, abs=1e-6)
+
+
 def _integrate_activation(u, a0, tau_act, tau_deact, target_fraction, dt=1e-5):
     a, t = a0, 0.0
     goal = a0 + target_fraction * (u - a0)
@@ -139,7 +168,8 @@ def test_evaluate_agrees_with_the_named_curves(m):
     rng = np.random.default_rng(3)
     for _ in range(300):
         a = rng.uniform(0.01, 1.0)
-        lm = m.l0 * rng.uniform(0.5, 1.6)
+        # from the shortest fiber allowed (pennation at its cap for the extensor) to 1.6 L0
+        lm = m.l0 * rng.uniform(max(m.min_fiber_length / m.l0, 0.3), 1.6)
         lmt = lm + m.ls * rng.uniform(0.95, 1.06)
         ft_n, v, alpha, lt, dv_dlm = m.evaluate(a, lm, lmt)
         alpha_ref = M.pennation_angle(lm, m.thickness)
@@ -181,3 +211,16 @@ def test_pennation_constant_thickness_and_cap():
 def test_invalid_muscle_parameters_are_refused():
     with pytest.raises(ValueError, match="positive"):
         M.MuscleModel(M.MuscleParams(900.0, 0.0, 0.05, 0.0))
+
+
+def test_fiber_velocity_slope_with_pennation_at_its_cap():
+    m = list(_muscles())[1]  # the pennated extensor
+    for frac in (0.7, 0.9, 0.99):
+        lm = frac * m.min_fiber_length  # below the cap's length α stays at acos(0.1)
+        for stretch in (1.01, 1.02, 1.04):  # toe and linear tendon, away from slack
+            lmt = lm * math.cos(M.MAX_PENNATION) + m.ls * stretch
+            *_, dv_dlm = m.evaluate(0.3, lm, lmt)
+            assert m.evaluate(0.3, lm, lmt)[2] == pytest.approx(M.MAX_PENNATION)
+            h = lm * 1e-7
+            fd = (m.evaluate(0.3, lm + h, lmt)[1] - m.evaluate(0.3, lm - h, lmt)[1]) / (2 * h)
+            assert dv_dlm == pytest.approx(fd, rel=1e-4)
