@@ -94,7 +94,8 @@ def trial_metrics(trial) -> dict:
     """:func:`step_info` of a :class:`armlab.trial.Trial`, plus ``diverged`` and, for the EPC
     family, ``feedforward`` = {"flexor": a*, "extensor": a_ant}."""
     v = trial.values
-    out = step_info(trial.time, trial.angle_deg, v["target_deg"], v["initial_deg"])
+    t, q = (trial.response[:, 0], trial.response[:, 1]) if len(trial.response) else (trial.time, trial.angle_deg)
+    out = step_info(t, q, v["target_deg"], v["initial_deg"])
     if trial.diverged:  # a run that failed has not settled, whatever its last samples say
         out["settling_time_s"] = out["settling_time_abs_s"] = None
     out["diverged"] = bool(trial.diverged)

@@ -154,10 +154,10 @@ class ArmSim:
         """Advance one timestep with these excitations (clipped to [0, 1]). False once diverged."""
         if self.diverged:
             return False
+        if u_flexor - u_flexor != 0.0 or u_extensor - u_extensor != 0.0:  # NaN or ±inf
+            return self._diverge(f"a controller returned a non-finite excitation ({u_flexor}, {u_extensor})")
         u_f = 0.0 if u_flexor < 0.0 else 1.0 if u_flexor > 1.0 else u_flexor
         u_e = 0.0 if u_extensor < 0.0 else 1.0 if u_extensor > 1.0 else u_extensor
-        if u_f != u_f or u_e != u_e:  # NaN from a controller
-            return self._diverge("a controller returned a non-finite excitation")
         # Hot path: views and constants held in locals; attribute lookups on MjData build views.
         model, data, dt = self.model, self.data, self.dt
         ef, ee = self._eval_f, self._eval_e

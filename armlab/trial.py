@@ -27,6 +27,8 @@ class Trial:
     message: str
     record_every: int
     signals: list[str] = field(default_factory=list)
+    # (time s, angle deg) of every step up to the last good one, for the metrics
+    response: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))
 
     def column(self, name: str) -> np.ndarray:
         return self.data[:, self.columns.index(name)]
@@ -66,8 +68,10 @@ def run_trial(
     also carries ``model_error.payload_kg``, the payload EPC's predictor does not know.
     """
     plant = plant_values(values)
-    sim = sim or ArmSim(plant, model_path)
-    sim.configure(plant)
+    if sim is None:
+        sim = ArmSim(plant, model_path)
+    else:
+        sim.configure(plant)
     ctrl = make_controller(controller)
     ctrl.reset(values, model_path)
     sim.reset(values["initial_deg"], ctrl.initial_activation())
@@ -75,6 +79,10 @@ def run_trial(
     snap = sim.snapshot()
     signal_names = sorted(ctrl.signals())
     rows = []
+    # time and angle of every good step, whatever record_every thins the table to: the
+    # metrics must not depend on how the trace is written
+    response_t, response_q = [snap.time], [snap.angle]
+    recorded = snap.time
 
     def record(s: Snapshot) -> None:
         sig = ctrl.signals()
@@ -86,13 +94,17 @@ def run_trial(
         if not sim.step(u[0], u[1]):
             break
         snap = sim.snapshot()
+        response_t.append(snap.time)
+        response_q.append(snap.angle)
         if i % record_every == 0:
             record(snap)
-    else:
-        if steps % record_every:
-            record(snap)
-    if sim.diverged:  # keep the state that failed, so the record shows how
-        record(sim.snapshot())
+            recorded = snap.time
+    if snap.time > recorded:  # the last good state, when --every skipped it
+        record(snap)
+    if sim.diverged:
+        failed = sim.snapshot()
+        if failed.time > snap.time:  # keep the state that failed (not one MuJoCo reset to t = 0)
+            record(failed)
     columns = Snapshot.columns() + [f"ctrl.{k}" for k in signal_names]
     return Trial(
         controller=controller,
@@ -103,4 +115,5 @@ def run_trial(
         message=sim.message,
         record_every=record_every,
         signals=signal_names,
+        response=np.column_stack([response_t, np.degrees(response_q)]),
     )

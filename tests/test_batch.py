@@ -104,3 +104,17 @@ def test_vectorised_muscle_math_equals_the_scalar_one():
                 want = m.evaluate(a[i, j], lm[i, j], lmt[i, j])
                 for k in range(5):
                     assert got[k][i, j] == pytest.approx(want[k], rel=1e-11, abs=1e-12), (k, i, j)
+
+
+def test_a_diverging_trial_has_the_same_metrics_batched_and_single():
+    v = P.resolve({"flexor.max_isometric_force": 5000.0, "constant.flexor": 1.0, "constant.extensor": 0.0})
+    single = run_trial(v, "constant", 1.0)
+    assert single.diverged
+    result = run_batch([v, P.resolve({})], "constant", 1.0)
+    assert result["diverged"].tolist() == [True, False]
+    m = trial_metrics(single)
+    for key, value in result["metrics"][0].items():
+        if value is None or isinstance(value, bool):
+            assert m[key] == value, key
+        else:
+            assert value == pytest.approx(m[key], abs=1e-9), key

@@ -97,10 +97,13 @@ def test_angle_outside_the_joint_range_is_diverged():
     assert "left its range" in s.message and "[0, 130]" in s.message
 
 
-def test_nan_excitation_is_diverged_not_clipped():
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_excitation_is_diverged_not_clipped(bad):
     s = ArmSim()
-    assert s.step(float("nan"), 0.1) is False
+    assert s.step(bad, 0.1) is False
     assert "non-finite excitation" in s.message
+    s.reset(75)
+    assert s.step(0.1, bad) is False
 
 
 def test_excitations_are_clipped_to_unit_range():
@@ -164,3 +167,33 @@ def test_changed_muscle_restarts_its_fiber_at_rest():
     assert s.lm[1] < 3 * m.l0  # not the old muscle's 16 L0
     # at rest: the fiber neither shortens nor lengthens (brentq's length tolerance sets the floor)
     assert abs(s.snapshot().fiber_velocity_norm[1]) < 1e-6
+
+
+def test_metrics_do_not_depend_on_how_the_trace_is_thinned():
+    from armlab.metrics import trial_metrics
+
+    v = P.resolve({})
+    full = trial_metrics(run_trial(v, "fepc", 3.0, record_every=1))
+    thin = trial_metrics(run_trial(v, "fepc", 3.0, record_every=300))
+    assert thin == full
+
+
+class _ExplodingSim(ArmSim):
+    """Drives the state to a huge velocity at 0.5 s, so MuJoCo resets its data."""
+
+    def step(self, u_f, u_e):
+        if abs(self.time - 0.5) < 1e-9:
+            self.data.qvel[self.index.dof] = 1e12
+        return super().step(u_f, u_e)
+
+
+def test_a_state_mujoco_reset_is_not_recorded_as_the_last_row():
+    from armlab.metrics import trial_metrics
+
+    v = P.resolve({})
+    trial = run_trial(v, "epc", 2.0, sim=_ExplodingSim(v))
+    assert trial.diverged and "reset it" in trial.message
+    assert trial.time[-1] == pytest.approx(0.5)  # no t = 0 row after the failure
+    m = trial_metrics(trial)
+    assert m["final_angle_deg"] == pytest.approx(trial.angle_deg[-1])
+    assert m["final_angle_deg"] > 10.0  # where the arm was, not MuJoCo's reset pose
