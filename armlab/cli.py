@@ -31,10 +31,8 @@ def resolve_values(args) -> dict[str, float]:
     """Defaults, then the preset, then each --set; raises ParamError with a one-line message."""
     layers = []
     if getattr(args, "preset", None):
-        try:
-            from .presets import preset_values
-        except ImportError:
-            raise P.ParamError("presets are not available in this build") from None
+        from .presets import preset_values
+
         layers.append(preset_values(args.preset))
     layers.append(dict(P.parse_assignment(s) for s in args.sets))
     return P.resolve(*layers)
@@ -64,11 +62,13 @@ def cmd_run(args) -> int:
     if not (args.duration > 0 and math.isfinite(args.duration)):
         return _fail(f"--duration must be a positive number of seconds, got {args.duration}")
     values = resolve_values(args)
+    out = open(args.csv, "w", newline="") if args.csv else None  # fail before, not after, the run
     t0 = time.perf_counter()
     trial = run_trial(values, args.controller, args.duration, args.model, record_every=args.every)
     wall = time.perf_counter() - t0
-    if args.csv:
-        trial.write_csv(args.csv)
+    if out:
+        with out:
+            trial.write_csv(out)
     summary = run_summary(trial)
     summary["wall_time_s"] = round(wall, 4)
     if args.json:
@@ -89,10 +89,8 @@ def run_summary(trial) -> dict:
         "diverged": trial.diverged,
         "message": trial.message,
     }
-    try:
-        from .metrics import trial_metrics
-    except ImportError:
-        return out
+    from .metrics import trial_metrics
+
     out.update(trial_metrics(trial))
     return out
 
@@ -134,16 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _extensions():
-    """Subcommands defined beside their feature (presets, reproduce, serve, ...)."""
-    out = []
-    for mod in ("presets", "reproduce", "lab.cli", "sweep"):
-        try:
-            module = __import__(f"armlab.{mod}", fromlist=["register_cli"])
-        except ImportError:
-            continue
-        if hasattr(module, "register_cli"):
-            out.append(module.register_cli)
-    return out
+    """Subcommands defined beside their feature; an import error here is a bug, not optional."""
+    from . import presets, reproduce, sweep
+    from .lab import cli as lab_cli
+
+    return [presets.register_cli, reproduce.register_cli, lab_cli.register_cli, sweep.register_cli]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (P.ParamError, ModelError) as exc:
         return _fail(str(exc))
+    except OSError as exc:  # an output path that cannot be written
+        return _fail(f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": "))
 
 
 if __name__ == "__main__":

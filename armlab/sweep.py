@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import json
 import math
 import os
 import sys
@@ -112,6 +113,14 @@ def _local_executor(workers: int) -> Executor:
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
 
 
+def _lost_worker(exc: BaseException) -> bool:
+    """Whether a chunk failed because its worker went away (retry), not because it raised."""
+    if isinstance(exc, (BrokenProcessPool, OSError, EOFError)):
+        return True
+    # Dask's names, matched by name so that distributed stays an optional import
+    return type(exc).__name__ in {"KilledWorker", "CommClosedError", "CancelledError", "FutureCancelledError"}
+
+
 def _shutdown(executor: Executor, wait: bool) -> None:
     try:
         executor.shutdown(wait=wait, cancel_futures=True)
@@ -128,11 +137,19 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
     header = names + METRIC_COLUMNS
     points = grid_points(axes)
     done: set[tuple[str, ...]] = set()
+    setup = {"controller": controller, "duration_s": duration_s, "model": model_path,
+             "grid": {a.name: list(a.values) for a in axes}, "base": base}
+    setup_path = out.with_name(out.name + ".setup.json")  # what the rows in ``out`` were run with
     if resume and out.exists():
         with open(out, newline="") as fh:
             rows = list(csv.reader(fh))
         if rows and rows[0] != header:
             raise P.ParamError(f"--resume: {out} has columns {rows[0][:len(names)]}, this sweep {names}")
+        before = json.loads(setup_path.read_text()) if setup_path.exists() else None
+        if before != json.loads(json.dumps(setup)):
+            differs = sorted(k for k in setup if before is None or before.get(k) != json.loads(json.dumps(setup[k])))
+            raise P.ParamError(f"--resume: {out} was run with another setup ({', '.join(differs)} differ"
+                               f"{'; no ' + setup_path.name if before is None else ''}); start a new --out")
         done = {tuple(repr(float(x)) for x in r[: len(names)]) for r in rows[1:] if r}
     todo = [p for p in points if point_key(p) not in done]
     workers = workers or os.cpu_count() or 1
@@ -144,6 +161,7 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
     writer = csv.writer(fh)
     if fresh:
         writer.writerow(header)
+        setup_path.write_text(json.dumps(setup, indent=1))
     client = None
     if dask_address:
         from distributed import Client  # optional extra: armlab[cluster]
@@ -169,10 +187,12 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
                 except BrokenProcessPool:
                     broken = True
                     continue
-                except Exception as exc:  # a worker lost on a cluster, or a chunk that raised
+                except Exception as exc:
+                    if not _lost_worker(exc):  # the chunk itself failed: again would fail again
+                        raise
                     retries[i] += 1
                     if retries[i] > MAX_RETRIES:
-                        raise RuntimeError(f"chunk {i} failed {retries[i]} times: {exc}") from exc
+                        raise RuntimeError(f"chunk {i} lost its worker {retries[i]} times: {exc}") from exc
                     continue
                 writer.writerows(rows)
                 fh.flush()
@@ -266,8 +286,14 @@ def cmd_sweep(args) -> int:
         raise P.ParamError(f"--plot: unknown metric '{args.plot}'; choose from {', '.join(METRIC_COLUMNS)}")
     if args.plot and len(axes) > 2:
         raise P.ParamError("--plot needs a grid of one or two parameters")
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise P.ParamError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if args.workers < 0:
+        raise P.ParamError(f"--workers must be 0 (the core count) or more, got {args.workers}")
     base = resolve_values(args)
     out = Path(args.out)
+    if not out.parent.is_dir():
+        raise P.ParamError(f"--out {out}: folder {out.parent} does not exist")
     try:
         summary = run_sweep(args.controller, axes, base, args.duration, out, workers=args.workers,
                             dask_address=args.dask, resume=args.resume, model_path=args.model)

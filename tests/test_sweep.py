@@ -128,3 +128,40 @@ def test_cli_sweep_writes_csv_and_heat_map(tmp_path, capsys):
     assert main(["sweep", "--controller", "fepc", "--grid", "fepc.k_l=0:1", "--duration", "1",
                  "--out", str(out)]) == 2
     assert "malformed --grid" in capsys.readouterr().err
+
+
+def test_resume_refuses_a_different_setup(tmp_path, base):
+    out = tmp_path / "s.csv"
+    axes = [Axis("target_deg", (40.0, 60.0))]
+    run_sweep("epc", axes, base, 0.3, out, workers=1, progress=False)
+    for change in ({"controller": "constant"}, {"duration_s": 3.0},
+                   {"base": P.resolve(base, {"friction_loss": 2.0})}):
+        kw = {"controller": "epc", "duration_s": 0.3, "base": base, **change}
+        with pytest.raises(P.ParamError, match="another setup"):
+            run_sweep(kw["controller"], axes, kw["base"], kw["duration_s"], out, workers=1,
+                      resume=True, progress=False)
+    again = run_sweep("epc", axes, base, 0.3, out, workers=1, resume=True, progress=False)
+    assert again["ran"] == 0 and again["skipped"] == 2
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["--duration", "-1"], "--duration must be a positive number"),
+    (["--duration", "nan"], "--duration must be a positive number"),
+    (["--duration", "1", "--workers", "-1"], "--workers must be 0"),
+])
+def test_cli_sweep_bad_arguments_fail_in_one_line(tmp_path, capsys, argv, expect):
+    code = main(["sweep", "--controller", "epc", "--grid", "target_deg=40:60:2",
+                 "--out", str(tmp_path / "x.csv"), *argv])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert expect in err and err.count("\n") == 1
+
+
+def test_outputs_in_a_missing_folder_fail_before_running(tmp_path, capsys):
+    missing = tmp_path / "nope" / "x.csv"
+    assert main(["sweep", "--controller", "epc", "--grid", "target_deg=40:60:2", "--duration", "1",
+                 "--out", str(missing)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["run", "--duration", "0.1", "--csv", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert str(missing) in err and err.count("\n") == 1
