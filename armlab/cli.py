@@ -92,6 +92,9 @@ def run_summary(trial) -> dict:
     from .metrics import trial_metrics
 
     out.update(trial_metrics(trial))
+    if out.get("epc_reachable") is False and not out["message"]:
+        out["message"] = (f"EPC cannot balance {trial.values['target_deg']:g} deg with an activation in "
+                          f"[0.01, 1]: the feedforward saturated at {out['feedforward']['flexor']:.2f}")
     return out
 
 

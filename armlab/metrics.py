@@ -103,4 +103,6 @@ def trial_metrics(trial) -> dict:
         out["feedforward"] = {
             m: float(trial.column(f"ctrl.feedforward.{m}")[-1]) for m in ("flexor", "extensor")
         }
+    if "ctrl.reachable" in trial.columns and len(trial.data):  # EPC's solve balanced the target
+        out["epc_reachable"] = bool(trial.column("ctrl.reachable")[-1] > 0.5)
     return {k: _finite_or_none(x) for k, x in out.items()}

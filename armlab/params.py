@@ -75,9 +75,12 @@ def _controller_params() -> list[Param]:
         *_band("large", 2.1, 1.1, 0.0085, "|e| > threshold_large_deg"),
         *_band("medium", 3.9, 0.8, 0.0085, "threshold_small_deg < |e| <= threshold_large_deg"),
         *_band("small", 4.2, 0.2, 0.0085, "|e| <= threshold_small_deg"),
-        Param("gsc.global_gain", "1/urad", 0.0, 1e-5, 1.2e-7,
-              "G multiplying the PID sum, per micro-radian of error (Table 1's 1.2e-7 = 0.12 activation per rad at Kp=1;"
-              " read per degree it would do nothing)", "gsc", 1e-9),
+        Param("gsc.global_gain", "1/unit", 0.0, 1e-5, 1.2e-7,
+              "G multiplying the PID sum, activation per unit of error (Table 1's 1.2e-7 per micro-radian"
+              " = 0.12 activation per rad at Kp=1)", "gsc", 1e-9),
+        Param("gsc.error_units_per_rad", "1/rad", 1.0, 1e6, 1e6,
+              "the unit the PID reads e in: 1e6 = micro-radian (DESIGN §3), 57.2958 = degree"
+              " (Table 1 read literally: the PID then does nothing), 1 = radian", "gsc", 1.0),
         Param("gsc.gate_deg", "deg", 0.0, 130.0, 5.0,
               "PID (integrator included) acts only while |e| <= gate; 130 = never gated (paper Fig. 8)", "gsc", 0.1),
         # FEPC: EPC with fiber-length and fiber-velocity feedback

@@ -220,3 +220,38 @@ def test_set_target_keeps_gsc_integrator_and_restarts_schemes():
     scheme.set_target(76.0)
     assert gsc.pid.integral == pytest.approx(learnt)
     assert scheme.segment == 0 and math.isnan(scheme.switch_time)
+
+
+def test_unreachable_target_is_said_not_silent(capsys):
+    import json
+
+    from armlab.cli import main
+
+    assert main(["run", "--controller", "epc", "--duration", "0.3", "--json",
+                 "--set", "payload_kg=10", "--set", "target_deg=100"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["epc_reachable"] is False
+    assert out["feedforward"]["flexor"] == pytest.approx(1.0)
+    assert "cannot balance 100 deg" in out["message"]
+    assert main(["run", "--controller", "epc", "--duration", "0.3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["epc_reachable"] is True and out["message"] == ""
+
+
+def test_band_thresholds_must_be_ordered():
+    from armlab.controllers import make_controller
+
+    c = make_controller("epc-gsc")
+    with pytest.raises(P.ParamError, match="gsc.threshold_small_deg=10 is above gsc.threshold_large_deg=5"):
+        c.reset(values(gsc__threshold_small_deg=10.0))
+
+
+def test_error_unit_reading_of_the_global_gain():
+    """Read per degree (Table 1 literally) the PID does nothing; per micro-radian it acts."""
+    finals = {}
+    for units in (1e6, 180 / math.pi):
+        t = run_trial(values(gsc__error_units_per_rad=units), "epc-gsc", 10.0, record_every=100)
+        finals[units] = t.final_angle_deg
+    epc = run_trial(values(), "epc", 10.0, record_every=100).final_angle_deg
+    assert abs(finals[180 / math.pi] - epc) < 0.01
+    assert abs(finals[1e6] - 75.0) < abs(epc - 75.0) - 0.5

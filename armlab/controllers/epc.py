@@ -166,4 +166,6 @@ class EpcController(Controller):
         return {
             "feedforward.flexor": self.feedforward[0],
             "feedforward.extensor": self.feedforward[1],
+            # 0 when no activation in [0.01, 1] balances the target (a* saturated)
+            "reachable": float(self.eq.reachable),
         }

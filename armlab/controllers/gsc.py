@@ -14,9 +14,9 @@ import math
 from dataclasses import dataclass
 
 from ..muscle import MIN_ACTIVATION
+from ..params import ParamError
 from .epc import EpcController
 
-MICRORAD_PER_RAD = 1e6
 BANDS = ("small", "medium", "large")  # signal `band` is 1, 2, 3 in this order; 0 = gate shut
 
 
@@ -34,20 +34,26 @@ class Schedule:
     threshold_large_deg: float
     threshold_small_deg: float
     gains: tuple[PidGains, PidGains, PidGains]  # (small, medium, large)
-    global_gain: float  # activation per micro-radian
+    global_gain: float  # activation per error unit
     gate_deg: float
+    error_units_per_rad: float = 1e6  # micro-radians: the reading under which Table 1 works
 
     @classmethod
     def from_values(cls, values: dict[str, float]) -> "Schedule":
         gains = tuple(
             PidGains(values[f"gsc.{b}.kp"], values[f"gsc.{b}.ki"], values[f"gsc.{b}.kd"]) for b in BANDS
         )
+        large, small = values["gsc.threshold_large_deg"], values["gsc.threshold_small_deg"]
+        if small > large:  # the medium band would never run
+            raise ParamError(f"gsc.threshold_small_deg={small:g} is above gsc.threshold_large_deg={large:g}; "
+                             "the small-error threshold must not exceed the large one")
         return cls(
-            threshold_large_deg=values["gsc.threshold_large_deg"],
-            threshold_small_deg=values["gsc.threshold_small_deg"],
+            threshold_large_deg=large,
+            threshold_small_deg=small,
             gains=gains,  # type: ignore[arg-type]
             global_gain=values["gsc.global_gain"],
             gate_deg=values["gsc.gate_deg"],
+            error_units_per_rad=values.get("gsc.error_units_per_rad", 1e6),
         )
 
     def band(self, abs_error_deg: float) -> int:
@@ -87,9 +93,9 @@ class GainScheduledPid:
             return 0.0
         self.band = s.band(abs_deg)
         g = s.gains[self.band - 1]
-        e_u = error_rad * MICRORAD_PER_RAD
+        e_u = error_rad * s.error_units_per_rad
         self.p = s.global_gain * g.kp * e_u
-        self.d = s.global_gain * g.kd * error_rate * MICRORAD_PER_RAD
+        self.d = s.global_gain * g.kd * error_rate * s.error_units_per_rad
         lo, hi = self.i_bounds
         self.integral = min(hi, max(lo, self.integral + s.global_gain * g.ki * e_u * dt))
         return self.p + self.integral + self.d
