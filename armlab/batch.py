@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from . import muscle as M
-from .plant import apply_plant_params, load_model, muscle_models
+from .plant import apply_plant_params, load_model, moment_arms, muscle_models
 from .sim import RANGE_MARGIN_RAD
 
 _SIN_MAX_PENNATION = math.sin(M.MAX_PENNATION)
@@ -188,18 +188,7 @@ class BatchSim:
 
     def moment_arms(self) -> np.ndarray:
         """−∂ℓ/∂q of each arm's two tendons (N, 2), m; as ``ArmSim.moment_arms``."""
-        m = self.models[0]
-        entries = []
-        for t in self._tid:
-            adr, nnz = m.ten_J_rowadr[t], m.ten_J_rownnz[t]
-            k = [j for j in range(adr, adr + nnz) if m.ten_J_colind[j] == self.index.dof]
-            entries.append(k[0] if k else -1)
-        out = np.zeros((self.n, 2))
-        for i, d in enumerate(self.datas):
-            for c, k in enumerate(entries):
-                if k >= 0:
-                    out[i, c] = -d.ten_J[k]
-        return out
+        return np.array([moment_arms(d, self.index) for d in self.datas])
 
     @property
     def angle(self) -> np.ndarray:

@@ -14,10 +14,12 @@ import numpy as np
 
 from .batch import BatchSim
 from .controllers import make_controller
-from .controllers.epc import EpcController, plant_values
+from .controllers.epc import EpcController
+from .plant import plant_values
 from .controllers.fepc import FepcController
 from .controllers.constant import ConstantController
 from .metrics import step_info
+from .muscle import MIN_ACTIVATION
 from .sim import Snapshot
 
 VECTORISED = {"constant", "epc", "fepc"}
@@ -45,7 +47,7 @@ class _Fepc:
     def compute(self, sim: BatchSim) -> np.ndarray:
         ln = sim.lm / sim.muscles.l0
         vn = sim.eval[1] / sim.muscles.vmax_ms
-        return np.clip(self.ff + self.k_l * (ln - self.ref) + self.k_v * vn, 0.01, 1.0)
+        return np.clip(self.ff + self.k_l * (ln - self.ref) + self.k_v * vn, MIN_ACTIVATION, 1.0)
 
 
 class _PerArm:

@@ -104,6 +104,8 @@ def measure(steps: int = 20000, rounds: int = 7, controllers: bool = True) -> di
     for _ in range(rounds):
         for k, fn in loops.items():
             samples[k].append(_time_block(fn, steps))
+    if sim.diverged:  # a stopped arm steps in no time: its figure would be meaningless
+        raise RuntimeError(f"bench: the timed arm diverged ({sim.message})")
     out = {k: statistics.median(v) for k, v in samples.items()}
     result = {
         "native_us": round(out["native_us"], 3),
@@ -185,6 +187,9 @@ def measure_batch(sizes: list[int], arm_steps: int = 100000, rounds: int = 5) ->
         for k, fn in loops.items():
             per = arm_steps if k == "native" else max(1, arm_steps // k) * k
             samples[k].append(_time_block(fn, per) if k == "native" else _time_arm_block(fn, arm_steps, per))
+    for n, sim in batches.items():
+        if sim.diverged.any():
+            raise RuntimeError(f"bench: {int(sim.diverged.sum())} of {n} batched arms diverged")
     nat = statistics.median(samples["native"])
     return {
         "native_us": round(nat, 3),

@@ -41,6 +41,7 @@ class PlantIndex:
     actuators: tuple[int, int]  # motor ids driving those tendons
     payload_body: int  # -1 when the model has none
     range_rad: tuple[float, float]
+    ten_j_entries: tuple[int, int]  # where ∂ℓ/∂q of each tendon sits in the sparse data.ten_J (−1: none)
 
 
 def load_model(path: str | Path | None = None) -> tuple[mujoco.MjModel, PlantIndex]:
@@ -81,6 +82,7 @@ def index_model(model: mujoco.MjModel, where: object = "model") -> PlantIndex:
             raise ModelError(f"{where}: actuator on tendon '{name}' must be a plain motor, not a <muscle>")
         actuators.append(a)
     lo, hi = model.jnt_range[joint] if model.jnt_limited[joint] else (-math.pi, math.pi)
+    dof = int(model.jnt_dofadr[joint])
     return PlantIndex(
         joint=joint,
         qpos=int(model.jnt_qposadr[joint]),
@@ -89,7 +91,32 @@ def index_model(model: mujoco.MjModel, where: object = "model") -> PlantIndex:
         actuators=(actuators[0], actuators[1]),
         payload_body=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "payload"),
         range_rad=(float(lo), float(hi)),
+        ten_j_entries=(_jacobian_entry(model, tendons[0], dof), _jacobian_entry(model, tendons[1], dof)),
     )
+
+
+def _jacobian_entry(model: mujoco.MjModel, tendon: int, dof: int) -> int:
+    # ten_J is sparse in mujoco 4.x; its pattern is fixed by the model
+    adr, nnz = model.ten_J_rowadr[tendon], model.ten_J_rownnz[tendon]
+    for k in range(adr, adr + nnz):
+        if model.ten_J_colind[k] == dof:
+            return int(k)
+    return -1
+
+
+def moment_arms(data: mujoco.MjData, index: PlantIndex) -> tuple[float, float]:
+    """−∂ℓ/∂q of the (flexor, extensor) tendons at the pose in ``data`` (m); positive flexes."""
+    j = data.ten_J
+    kf, ke = index.ten_j_entries
+    return (-float(j[kf]) if kf >= 0 else 0.0), (-float(j[ke]) if ke >= 0 else 0.0)
+
+
+def plant_values(values: dict[str, float]) -> dict[str, float]:
+    """The parameters the simulated plant runs with: it also carries the payload that EPC's
+    predictor is not told about (``model_error.payload_kg``)."""
+    out = dict(values)
+    out["payload_kg"] = values["payload_kg"] + values.get("model_error.payload_kg", 0.0)
+    return out
 
 
 def apply_plant_params(model: mujoco.MjModel, index: PlantIndex, values: dict[str, float]) -> None:

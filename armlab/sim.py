@@ -18,7 +18,7 @@ import mujoco
 
 from . import params as P
 from .muscle import MIN_ACTIVATION, activation_rate
-from .plant import MUSCLES, apply_plant_params, load_model, muscle_models
+from .plant import MUSCLES, apply_plant_params, load_model, moment_arms, muscle_models
 
 # An angle this far past the joint's range means the soft limit gave way, not contact.
 RANGE_MARGIN_RAD = math.radians(2.0)
@@ -104,7 +104,6 @@ class ArmSim:
         self.muscles = muscle_models(self.values)
         self._tendon_ids = self.index.tendons
         self._act_ids = self.index.actuators
-        self._ten_j_index = tuple(self._jacobian_entry(t) for t in self._tendon_ids)
         if hasattr(self, "lm"):  # mid-run change: keep the state, recompute what depends on it
             mujoco.mj_forward(self.model, self.data)
             try:
@@ -217,20 +216,9 @@ class ArmSim:
     def angle(self) -> float:
         return float(self.data.qpos[self.index.qpos])
 
-    def _jacobian_entry(self, tendon: int) -> int:
-        """Where ∂ℓ/∂q of this tendon for the hinge sits in the sparse ``data.ten_J`` (−1: none)."""
-        m = self.model
-        adr, nnz = m.ten_J_rowadr[tendon], m.ten_J_rownnz[tendon]
-        for k in range(adr, adr + nnz):
-            if m.ten_J_colind[k] == self.index.dof:
-                return int(k)
-        return -1
-
     def moment_arms(self) -> tuple[float, float]:
         """−∂ℓ/∂q of each tendon at the current pose (m); positive flexes."""
-        j = self.data.ten_J
-        kf, ke = self._ten_j_index
-        return (-float(j[kf]) if kf >= 0 else 0.0), (-float(j[ke]) if ke >= 0 else 0.0)
+        return moment_arms(self.data, self.index)
 
     def snapshot(self) -> Snapshot:
         mf, me = self.muscles

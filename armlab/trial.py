@@ -11,7 +11,7 @@ from typing import TextIO
 import numpy as np
 
 from .controllers import make_controller
-from .controllers.epc import plant_values
+from .plant import plant_values
 from .sim import ArmSim, Snapshot
 
 

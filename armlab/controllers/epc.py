@@ -21,7 +21,7 @@ import mujoco
 from scipy.optimize import brentq
 
 from ..muscle import MIN_ACTIVATION, MuscleModel
-from ..plant import apply_plant_params, load_model, muscle_models
+from ..plant import apply_plant_params, load_model, moment_arms, muscle_models, plant_values  # noqa: F401 (re-export)
 from .base import Controller
 
 # Half-width of the finite difference for the joint stiffness (rad); small against the
@@ -57,13 +57,6 @@ def predictor_values(values: dict[str, float]) -> dict[str, float]:
     return out
 
 
-def plant_values(values: dict[str, float]) -> dict[str, float]:
-    """The parameters the simulated plant runs with: it also carries the unknown payload."""
-    out = dict(values)
-    out["payload_kg"] = values["payload_kg"] + values.get("model_error.payload_kg", 0.0)
-    return out
-
-
 class EquilibriumPredictor:
     """Static model of the arm: musculotendon geometry and gravity from MuJoCo, forces from Thelen."""
 
@@ -80,15 +73,8 @@ class EquilibriumPredictor:
         d.qvel[:] = 0.0
         d.qpos[ix.qpos] = q
         mujoco.mj_forward(m, d)
-        lengths, arms = [], []
-        for t in ix.tendons:
-            lengths.append(float(d.ten_length[t]))
-            arm = 0.0
-            adr = m.ten_J_rowadr[t]
-            for k in range(adr, adr + m.ten_J_rownnz[t]):  # ten_J is sparse in mujoco 4.x
-                if m.ten_J_colind[k] == ix.dof:
-                    arm = -float(d.ten_J[k])
-            arms.append(arm)
+        lengths = [float(d.ten_length[t]) for t in ix.tendons]
+        arms = moment_arms(d, ix)
         # qfrc_bias at rest is the generalized gravity force the actuators must cancel
         return (lengths[0], lengths[1]), (arms[0], arms[1]), float(d.qfrc_bias[ix.dof])
 
