@@ -12,19 +12,30 @@ from __future__ import annotations
 
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import viser
 
 from ..plant import load_model
-from .loop import LabLoop
+from .loop import LabLoop, LoopGroup
 from .session import LIVE_WINDOW_S, LabSession, format_metrics  # noqa: F401  (re-exported)
 
 SCENE_HZ = 40.0  # aim above the 30 Hz promise: a busy machine delays some frames
 PLOT_EVERY = 3  # scene frames per plot update (13 Hz)
 TEXT_EVERY = 8  # scene frames per status/metrics text update (5 Hz)
+# Sandbox mode: one Python process draws every tab's page under the GIL, so each page is
+# redrawn less often and its plots carry fewer points (measured with armlab.lab.load).
+SANDBOX_SCENE_HZ = 20.0
+SANDBOX_PLOT_EVERY = 2  # 10 Hz
+SANDBOX_TEXT_EVERY = 4  # 5 Hz
+SANDBOX_PLOT_POINTS = 500
+SANDBOX_TICK_S = 0.005  # the loop group's turn: every session's commands and steps each 5 ms
+ENGINES = ("group", "threads")  # sandbox: all loops on one thread (measured cheaper), or one each
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 MODES = ("shared", "sandbox")
+# A tab that closes while the pump draws its page: the last messages go nowhere, as intended.
+warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection")
 MAX_SESSIONS = 40
 
 
@@ -39,9 +50,11 @@ class LabApp:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, values: dict | None = None,
                  controller: str = "constant", model_path: str | Path | None = None,
-                 mode: str = "shared", max_sessions: int = MAX_SESSIONS):
+                 mode: str = "shared", max_sessions: int = MAX_SESSIONS, engine: str = "group"):
         if mode not in MODES:
             raise ValueError(f"unknown mode '{mode}'; choose from {', '.join(MODES)}")
+        if engine not in ENGINES:
+            raise ValueError(f"unknown engine '{engine}'; choose from {', '.join(ENGINES)}")
         if max_sessions < 1:
             raise ValueError("max_sessions must be at least 1")
         self.mode, self.max_sessions = mode, int(max_sessions)
@@ -52,6 +65,8 @@ class LabApp:
         self._building: set[int] = set()  # client ids whose session is being built
         self._gone: set[int] = set()  # clients that left while their session was being built
         self.shared: LabSession | None = None
+        self.engine = engine
+        self.group = LoopGroup(SANDBOX_TICK_S) if mode == "sandbox" and engine == "group" else None
         loop = LabLoop(values, controller, model_path) if mode == "shared" else None
         self.server = viser.ViserServer(host=host, port=port, label="armlab", verbose=False)
         try:
@@ -68,6 +83,8 @@ class LabApp:
                 self.server.on_client_disconnect(self._on_disconnect)
         except BaseException:  # don't leave a listening server behind a failed start
             self.server.stop()
+            if self.group is not None:
+                self.group.stop()
             raise
         self._stop = threading.Event()
         self._pump = threading.Thread(target=self._run, name="armlab-pump", daemon=True)
@@ -136,6 +153,8 @@ class LabApp:
             self._sessions.clear()
         for s in sessions:
             s.close()
+        if self.group is not None:
+            self.group.stop()
         self.server.stop()
 
     # --- sandbox mode: a session per tab --------------------------------------------------------------
@@ -154,10 +173,10 @@ class LabApp:
         session = None
         try:
             values, controller, model_path = self._defaults
-            loop = LabLoop(values, controller, model_path)
+            loop = LabLoop(values, controller, model_path, tick_s=SANDBOX_TICK_S)
             session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
-                                 camera=self.server.initial_camera)
-            loop.start()
+                                 camera=self.server.initial_camera, plot_points=SANDBOX_PLOT_POINTS)
+            loop.start(self.group)
         except Exception as exc:  # one tab's failed build must not take the server down
             print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}")
         with self._lock:
@@ -180,7 +199,10 @@ class LabApp:
 
     # --- the pump thread ---------------------------------------------------------------------------
     def _run(self) -> None:
-        period = 1.0 / SCENE_HZ
+        shared = self.mode == "shared"
+        period = 1.0 / (SCENE_HZ if shared else SANDBOX_SCENE_HZ)
+        plot_every = PLOT_EVERY if shared else SANDBOX_PLOT_EVERY
+        text_every = TEXT_EVERY if shared else SANDBOX_TEXT_EVERY
         next_t = time.perf_counter()
         n = 0
         while not self._stop.is_set():
@@ -189,9 +211,9 @@ class LabApp:
                     continue
                 try:
                     session.draw_scene()
-                    if n % PLOT_EVERY == 0:
+                    if n % plot_every == 0:
                         session.draw_plots()
-                    if n % TEXT_EVERY == 0:
+                    if n % text_every == 0:
                         session.draw_text()
                 except Exception as exc:  # a drawing problem (or a tab just gone) must not stop the lab
                     if not session.closed:

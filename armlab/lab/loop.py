@@ -39,6 +39,7 @@ TICK_S = 0.002  # wall time between pacing checks; commands wait at most this lo
 MAX_LAG_S = 0.25  # wall seconds behind schedule before the pace is re-anchored (frames dropped)
 TRIAL_RANGE_S = (0.1, 120.0)
 PULSE_RANGE = (-20.0, 20.0, 0.001, 2.0)  # N·m min, max; s min, max
+TRIAL_CHUNK = 500  # physics steps of a trial between publishes (~7 ms of CPU)
 
 TARGET_COLUMN = "lab.target_deg"  # recorded for the plots; not part of the CSV export
 
@@ -113,9 +114,11 @@ class LabLoop:
     """The arm, its controller, the run record and the pacing, owned by one thread."""
 
     def __init__(self, values: dict[str, float] | None = None, controller: str = "constant",
-                 model_path: str | Path | None = None, record_every: int = RECORD_EVERY):
+                 model_path: str | Path | None = None, record_every: int = RECORD_EVERY,
+                 tick_s: float = TICK_S):
         self.model_path = model_path
         self.record_every = record_every
+        self.tick_s = tick_s  # wall s between pacing checks: longer = fewer wake-ups under the GIL
         self._values = P.resolve(values or {})
         self.sim = ArmSim(plant_values(self._values), model_path)  # touched only by the loop thread once started
         self.dt = self.sim.dt
@@ -123,7 +126,10 @@ class LabLoop:
         self.latencies_ms: deque[float] = deque(maxlen=200)  # queue → applied, last commands
         self._events: queue.Queue[LabEvent] = queue.Queue()
         self._thread: threading.Thread | None = None
+        self._group: LoopGroup | None = None
         self._stop = threading.Event()
+        self._trial_left = 0  # steps of the running trial still to simulate
+        self._trial_s = 0.0
         self._speed = 1.0
         self._playing = False
         self._paused_reason = ""
@@ -146,21 +152,30 @@ class LabLoop:
         self._reset_run()
 
     # --- lifecycle -------------------------------------------------------------------------------
-    def start(self) -> "LabLoop":
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="armlab-sim", daemon=True)
-            self._thread.start()
+    def start(self, group: "LoopGroup | None" = None) -> "LabLoop":
+        """Run on a thread of its own, or (``group``) be stepped by a group's one thread."""
+        if self._thread is None and self._group is None:
+            if group is not None:
+                self._group = group
+                group.add(self)
+            else:
+                self._thread = threading.Thread(target=self._run, name="armlab-sim", daemon=True)
+                self._thread.start()
         return self
 
     def stop(self, timeout: float = 5.0) -> None:
-        """Stop the loop thread and wait for it; safe to call twice."""
+        """Stop the loop (its thread, or its place in a group) and wait for it; safe to call twice."""
         self._stop.set()
         self._send(lambda: None)  # wake a paused loop
         if self._thread is not None:
             self._thread.join(timeout)
+        if self._group is not None:
+            self._group.remove(self)
 
     @property
     def alive(self) -> bool:
+        if self._group is not None:
+            return not self._stop.is_set() and self._group.alive
         return self._thread is not None and self._thread.is_alive()
 
     # --- commands (any thread) -------------------------------------------------------------------
@@ -313,13 +328,24 @@ class LabLoop:
                 self._fail("Simulation error", f"{type(exc).__name__}: {exc}", exc)
 
     def _tick(self) -> None:
-        if not self._playing:
+        """One turn of the loop's own thread: wait for a command when idle, else work and nap."""
+        if not self._playing and not self._trial_left:
             try:
                 item = self._commands.get(timeout=0.05)
             except queue.Empty:
                 return
             self._apply(*item)
             self._drain()
+            return
+        self.work()
+        if not self._trial_left:  # a trial runs unpaced
+            time.sleep(self.tick_s)
+
+    def work(self) -> None:
+        """Do what is due now without waiting: a chunk of the trial, or the queued commands and
+        the physics steps that catch up with wall-clock. Called by the loop's thread or a group's."""
+        if self._trial_left:
+            self._trial_chunk()  # commands wait until the trial is done, as the user expects
             return
         self._drain()
         if not self._playing:
@@ -335,10 +361,9 @@ class LabLoop:
             self._advance(n)
         self._achieved = self._pace.sample(self.sim.time)
         self._publish()
-        time.sleep(TICK_S)
 
     def _drain(self) -> None:
-        while True:
+        while not self._trial_left:  # commands after a Run trial wait until it is done
             try:
                 item = self._commands.get_nowait()
             except queue.Empty:
@@ -405,6 +430,7 @@ class LabLoop:
     def _fail(self, title: str, message: str, exc: BaseException) -> None:
         traceback.print_exception(exc)
         self._trial_running = False
+        self._trial_left = 0
         self._set_playing(False, reason=message)
         self._events.put(LabEvent("error", title, message + " — the run is paused; Reset to start again."))
         self._publish()
@@ -490,26 +516,29 @@ class LabLoop:
         self._pulse = (torque, self.sim.time + duration)
 
     def _trial(self, duration: float) -> None:
-        """Reset, then simulate ``duration`` s without pacing, publishing progress as it goes."""
+        """Reset, then simulate ``duration`` s without pacing, in chunks (see :meth:`work`)."""
         self._trial_running = True
         self._reset_run()
         self._playing = False
-        steps = int(round(duration / self.dt))
-        done = 0
-        while done < steps and not self._stop.is_set() and not self.sim.diverged:
-            chunk = min(500, steps - done)
-            self._advance(chunk)
-            done += chunk
-            self._publish()
-            if self._paused_reason:  # controller failed
-                break
+        self._trial_s = duration
+        self._trial_left = max(1, int(round(duration / self.dt)))
+        self._publish()
+
+    def _trial_chunk(self, steps: int = TRIAL_CHUNK) -> None:
+        chunk = min(steps, self._trial_left)
+        self._advance(chunk)
+        self._trial_left -= chunk
+        self._publish()
+        if self._trial_left and not (self._stop.is_set() or self.sim.diverged or self._paused_reason):
+            return
+        self._trial_left = 0
         if self._run_steps % self.record_every:  # the trial's last state, off the 10 ms grid
             self._record(self._snap)
         self._trial_running = False
         self._whole_run = True
         self._set_playing(False, reason=self._paused_reason)
         if not self.sim.diverged and not self._paused_reason:
-            self._events.put(LabEvent("info", "Trial done", f"{duration:g} s simulated; curves show the whole trial."))
+            self._events.put(LabEvent("info", "Trial done", f"{self._trial_s:g} s simulated; curves show the whole trial."))
         self._publish()
 
     def _keep_baseline(self) -> None:
@@ -520,3 +549,56 @@ class LabLoop:
     def _clear_baseline(self) -> None:
         with self._baseline_lock:
             self._baseline = None
+
+
+class LoopGroup:
+    """One thread stepping many loops in turn (sandbox mode: a session per browser tab).
+
+    Measured on 2 cores (python -m armlab.lab.load): 16 loops on threads of their own cost
+    0.66–1.03 cores for the wake-ups and GIL hand-offs alone, the same 16 stepped by one thread
+    0.26–0.38 cores — about what the physics itself needs. A trial in one session runs a chunk
+    per turn, so the others keep real time meanwhile.
+    """
+
+    def __init__(self, tick_s: float = 0.005):
+        self.tick_s = tick_s
+        self._loops: list[LabLoop] = []
+        self._lock = threading.Lock()  # held while a loop is stepped: remove() waits for it
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="armlab-sim-group", daemon=True)
+        self._thread.start()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def __len__(self) -> int:
+        return len(self._loops)
+
+    def add(self, loop: LabLoop) -> None:
+        with self._lock:
+            self._loops.append(loop)
+
+    def remove(self, loop: LabLoop) -> None:
+        with self._lock:
+            if loop in self._loops:
+                self._loops.remove(loop)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            busy = False
+            for loop in list(self._loops):
+                with self._lock:
+                    if loop not in self._loops:
+                        continue  # removed meanwhile
+                    try:
+                        loop.work()
+                    except Exception as exc:  # that session pauses with the reason; the rest run on
+                        loop._fail("Simulation error", f"{type(exc).__name__}: {exc}", exc)
+                    busy = busy or bool(loop._trial_left)
+                time.sleep(0)  # let GUI callbacks and the pump in between sessions
+            self._stop.wait(0.0 if busy else self.tick_s)

@@ -70,7 +70,9 @@ class LivePlots:
     so a missing baseline is a copy of the live curve, hidden beneath it, rather than NaN.
     """
 
-    def __init__(self, server: viser.ViserServer | viser.ClientHandle, height: int = 170):
+    def __init__(self, server: viser.ViserServer | viser.ClientHandle, height: int = 170,
+                 max_points: int = MAX_POINTS):
+        self.max_points = max_points  # per series sent; fewer = less to encode per refresh
         self.handles: dict[str, viser.GuiUplotHandle] = {}
         for key, (title, curves) in CHARTS.items():
             n = 1 + len(curves) + sum(c.baseline for c in curves)
@@ -81,10 +83,10 @@ class LivePlots:
             )
 
     def show(self, columns: list[str], rows: np.ndarray, baseline: dict[str, np.ndarray] | None) -> None:
-        """Draw ``rows`` (record columns ``columns``), thinned to MAX_POINTS."""
+        """Draw ``rows`` (record columns ``columns``), thinned to ``max_points``."""
         if len(rows) < 2:
             return
-        stride = max(1, -(-len(rows) // MAX_POINTS))
+        stride = max(1, -(-len(rows) // self.max_points))
         rows = rows[::stride]
         col = {c: i for i, c in enumerate(columns)}
         x = rows[:, col["time"]]

@@ -105,6 +105,7 @@ class MujocoScene:
         }
         self.target_label = server.scene.add_label(f"{root}/target_label", "target", font_screen_scale=0.9)
         self._payload_visible: bool | None = None
+        self._posed_static = False
         self._reach_geoms = [g for g in self.geoms if int(model.geom_bodyid[g]) in self.ghosts]
         self._add_dial()
         self.frame_camera()
@@ -242,8 +243,12 @@ class MujocoScene:
         g.qpos[self.index.qpos] = target_rad
         mujoco.mj_kinematics(m, g)
         with self.server.atomic():
-            for b, h in self.bodies.items():
-                h.position, h.wxyz = d.xpos[b], d.xquat[b]
+            # Bodies that cannot move are posed once; the rest every frame.
+            for b in (self.moving if self._posed_static else self.bodies):
+                if b in self.bodies:
+                    h = self.bodies[b]
+                    h.position, h.wxyz = d.xpos[b], d.xquat[b]
+            self._posed_static = True
             for b, h in self.ghosts.items():
                 h.position, h.wxyz = g.xpos[b], g.xquat[b]
             if self._reach_geoms:

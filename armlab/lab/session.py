@@ -14,7 +14,7 @@ import viser
 
 from .gui import LabControls, audience
 from .loop import LabLoop
-from .plots import LivePlots
+from .plots import MAX_POINTS, LivePlots
 from .scene import MujocoScene
 
 LIVE_WINDOW_S = 10.0  # rolling plot window while the arm runs live
@@ -49,7 +49,8 @@ def _sweep_panel(target, loop: LabLoop, panel):
 class LabSession:
     """A loop and its page on ``target`` (a ViserServer or a ClientHandle); ``close()`` frees it."""
 
-    def __init__(self, target, loop: LabLoop, model, index, static_dir: Path, camera=None):
+    def __init__(self, target, loop: LabLoop, model, index, static_dir: Path, camera=None,
+                 plot_points: int = MAX_POINTS):
         self.target, self.loop = target, loop
         self.scene = MujocoScene(target, model, index, camera=camera)
         gui = target.gui
@@ -58,7 +59,7 @@ class LabSession:
         panel = gui.add_panel()
         with panel.add_tab("Plots", viser.Icon.CHART_LINE):
             self.metrics_md = gui.add_markdown(format_metrics(None))
-            self.plots = LivePlots(target)
+            self.plots = LivePlots(target, max_points=plot_points)
         self.sweep = _sweep_panel(target, loop, panel)
         panel.dock_left()
         panel.set_width(520)

@@ -1,0 +1,182 @@
+"""Load test: N stand-in tabs on one lab server; what each session and each tab achieved.
+
+    python -m armlab.lab.load --mode sandbox --clients 16 --seconds 30
+    python -m armlab.lab.load --mode shared --clients 30 --seconds 30
+
+The server runs in this process; the tabs (:mod:`armlab.lab.wsclient`, viser's wire protocol
+without rendering) run in a child process, so the CPU figures are the server's alone. Every
+session plays EPC on a step program (the arm keeps moving). Reported: per session the achieved
+real-time factor (simulated s per wall s, a backlog still to be simulated counted in); per tab
+scene frames/s and plot refreshes/s as received; server CPU (share of one core; 2.0 = both cores
+of this machine) and resident memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+WARMUP_S = 3.0
+
+
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident memory of a process in MB (Linux /proc)."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+# --- the child process: tabs ------------------------------------------------------------------------
+def _tabs_main(url: str, n: int) -> int:
+    """Open ``n`` tabs; on stdin 'mark' start counting, on 'report' print rates and exit."""
+    from .wsclient import TabPool
+
+    pool = TabPool()
+    tabs = [pool.open(url) for _ in range(n)]
+    print("opened", flush=True)
+    marks = None
+    for line in sys.stdin:
+        cmd = line.strip()
+        if cmd == "mark":
+            marks = (time.perf_counter(), time.process_time(),
+                     [(len(t.state.frames), len(t.state.plots), t.state.bytes_in) for t in tabs])
+        elif cmd == "report":
+            w0, c0, counts = marks
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            per = [{"frames_per_s": round((len(t.state.frames) - f) / wall, 1),
+                    "plots_per_s": round((len(t.state.plots) - p) / wall, 1),
+                    "kbytes_per_s": round((t.state.bytes_in - b) / wall / 1024, 1),
+                    "full": bool(t.state.modals)}
+                   for t, (f, p, b) in zip(tabs, counts)]
+            print(json.dumps({"tabs": per, "client_cpu": round(cpu / wall, 3)}), flush=True)
+            break
+    pool.close_all()
+    return 0
+
+
+# --- the server side ----------------------------------------------------------------------------------
+def _paced(s0, s1, wall: float) -> float:
+    return ((s1.snapshot.time - s0.snapshot.time) + (s1.lag_s - s0.lag_s)) / wall
+
+
+def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
+             controller: str = "epc", max_sessions: int | None = None, engine: str = "group") -> dict:
+    """Serve, connect ``clients`` tabs, play every session, measure ``seconds``; a report dict."""
+    from .app import LabApp
+
+    rss0 = rss_mb()
+    app = LabApp(port=0, controller=controller, mode=mode, engine=engine,
+                 max_sessions=max_sessions or max(clients, 1)).start()
+    child = subprocess.Popen([sys.executable, "-m", "armlab.lab.load", "--tabs-only", app.url, str(clients)],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                             cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    try:
+        child.stdout.readline()  # "opened"
+        want = min(clients, app.max_sessions) if mode == "sandbox" else 1
+        deadline = time.monotonic() + 60 + clients
+        while time.monotonic() < deadline and (
+                len(app.sessions()) < want or len(app.server.get_clients()) < clients):
+            time.sleep(0.1)
+        joined = len(app.server.get_clients())
+        sessions = app.sessions()
+        for s in sessions.values():
+            s.loop.set_program("steps", other_deg=30.0, period_s=4.0)
+            s.loop.play()
+        time.sleep(WARMUP_S)
+        child.stdin.write("mark\n")
+        child.stdin.flush()
+        st0 = {k: s.loop.status() for k, s in sessions.items()}
+        f0 = {k: (s.frames, s.plot_updates) for k, s in sessions.items()}
+        w0, c0 = time.perf_counter(), time.process_time()
+        time.sleep(seconds)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        st1 = {k: s.loop.status() for k, s in sessions.items()}
+        child.stdin.write("report\n")
+        child.stdin.flush()
+        tabs = json.loads(child.stdout.readline())
+        rtf = {k: _paced(st0[k], st1[k], wall) for k in sessions}
+        sent = {k: ((s.frames - f0[k][0]) / wall, (s.plot_updates - f0[k][1]) / wall / 4)
+                for k, s in sessions.items()}
+        dropped = {k: st1[k].dropped_s - st0[k].dropped_s for k in sessions}
+        rss1 = rss_mb()
+    finally:
+        if child.poll() is None:
+            child.stdin.close()
+            child.wait(30)
+        app.stop()
+    per_tab = tabs["tabs"]
+    served = [t for t in per_tab if not t["full"]]
+
+    def spread(xs):
+        xs = list(xs)
+        return {"min": round(min(xs), 3), "median": round(statistics.median(xs), 3),
+                "max": round(max(xs), 3)} if xs else None
+
+    return {
+        "mode": mode, "clients": clients, "clients_connected": joined, "sessions": len(sessions),
+        "refused_full": app.refused, "seconds": seconds, "controller": controller, "cpus": os.cpu_count(),
+        "engine": engine if mode == "sandbox" else "thread",
+        "realtime_factor": spread(rtf.values()),
+        "realtime_factor_per_session": [round(v, 3) for v in rtf.values()],
+        "sessions_at_x1": sum(v >= 0.98 for v in rtf.values()),
+        "dropped_sim_s_total": round(sum(dropped.values()), 3),
+        "server_frames_per_s_per_session": spread(f for f, _ in sent.values()),
+        "server_plot_refreshes_per_s_per_session": spread(p for _, p in sent.values()),
+        "tab_frames_per_s": spread(t["frames_per_s"] for t in served),
+        "tab_plots_per_s": spread(t["plots_per_s"] for t in served),
+        "tab_kbytes_per_s": spread(t["kbytes_per_s"] for t in served),
+        "server_cpu_cores": round(cpu / wall, 3),
+        "client_process_cpu_cores": tabs["client_cpu"],
+        "server_rss_mb": round(rss1, 1),
+        "server_rss_growth_mb": round(rss1 - rss0, 1),
+    }
+
+
+def format_load(r: dict) -> str:
+    def s(d, unit=""):
+        return "—" if d is None else f"min {d['min']:g}{unit} · median {d['median']:g}{unit} · max {d['max']:g}{unit}"
+
+    return "\n".join([
+        f"lab load: {r['mode']} mode, {r['clients']} tabs ({r['clients_connected']} connected, "
+        f"{r['sessions']} sessions, {r['refused_full']} told the lab is full), {r['seconds']:g} s, "
+        f"controller {r['controller']}, simulation on {r['engine']}, {r['cpus']} CPUs",
+        f"  real-time factor per session  {s(r['realtime_factor'])}  ({r['sessions_at_x1']}/{r['sessions']} at >= 0.98)",
+        f"    each session               {' '.join(f'{v:.3f}' for v in r['realtime_factor_per_session'])}",
+        f"  simulated time dropped       {r['dropped_sim_s_total']:g} s in all",
+        f"  scene frames/s at each tab   {s(r['tab_frames_per_s'])}",
+        f"  plot refreshes/s at each tab {s(r['tab_plots_per_s'])}",
+        f"  data received per tab        {s(r['tab_kbytes_per_s'], ' KB/s')}",
+        f"  frames/s sent per session    {s(r['server_frames_per_s_per_session'])}",
+        f"  server CPU                   {r['server_cpu_cores']:.2f} cores (tabs' process: {r['client_process_cpu_cores']:.2f})",
+        f"  server memory                {r['server_rss_mb']:.0f} MB resident (+{r['server_rss_growth_mb']:.0f} MB)",
+    ])
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--tabs-only"]:
+        return _tabs_main(argv[1], int(argv[2]))
+    ap = argparse.ArgumentParser(prog="python -m armlab.lab.load", description=__doc__.split("\n")[0])
+    ap.add_argument("--mode", choices=("shared", "sandbox"), default="sandbox")
+    ap.add_argument("--clients", type=int, default=16)
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--controller", default="epc")
+    ap.add_argument("--max-sessions", type=int, default=None)
+    ap.add_argument("--engine", choices=("group", "threads"), default="group",
+                    help="sandbox: every session's loop on one thread (default) or a thread each")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    r = run_load(a.mode, a.clients, a.seconds, a.controller, a.max_sessions, a.engine)
+    print(json.dumps(r, indent=2) if a.json else format_load(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
