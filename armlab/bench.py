@@ -206,6 +206,12 @@ def _time_arm_block(fn, arm_steps: int, per: int) -> float:
 
 
 def run_bench(args) -> int:
+    if getattr(args, "clients", None):  # the lab under load: N stand-in browser tabs
+        from .lab.load import format_load, run_load
+
+        result = run_load(args.mode, args.clients, args.seconds)
+        print(json.dumps(result) if args.json else format_load(result))
+        return 0
     if getattr(args, "batch", None):
         result = measure_batch(args.batch, rounds=args.rounds)
         if args.json:

@@ -127,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--lab", action="store_true", help="also measure the browser lab (one client)")
     bench.add_argument("--batch", type=int, action="append", metavar="N",
                        help="per-arm cost of the batch engine for N arms (repeatable)")
+    bench.add_argument("--clients", type=int, metavar="N",
+                       help="load the browser lab with N websocket tabs (see python -m armlab.lab.load)")
+    bench.add_argument("--mode", choices=("shared", "sandbox"), default="shared",
+                       help="with --clients: one shared arm, or a session per tab")
+    bench.add_argument("--seconds", type=float, default=20.0, help="with --clients: measured wall seconds")
     bench.set_defaults(func=cmd_bench)
 
     for register in _extensions():
