@@ -11,6 +11,7 @@ import numpy as np
 from .. import params as P
 
 FORMAT = "armlab-params/1"
+MAX_UPLOAD_BYTES = 64 * 1024  # a full parameter file is ~4 KB; anything far larger is not one
 
 
 def params_json(values: dict[str, float], controller: str) -> str:
@@ -25,11 +26,15 @@ def parse_params_json(text: str | bytes, controllers: set[str]) -> tuple[dict[st
 
     Accepts the lab's own format or a flat ``{name: value}`` object. Numbers only (a JSON string
     is a wrong type here even if it reads as a number); nothing is applied unless all is valid.
+    Files over ``MAX_UPLOAD_BYTES`` are refused unread.
     """
+    if len(text) > MAX_UPLOAD_BYTES:
+        raise P.ParamError(f"the file is {len(text) / 1024:.0f} KB; a parameter file is at most "
+                           f"{MAX_UPLOAD_BYTES // 1024} KB")
     try:
         doc = json.loads(text)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise P.ParamError(f"not a JSON file: {exc}") from None
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+        raise P.ParamError(f"not a JSON file: {type(exc).__name__}: {str(exc)[:200]}") from None
     if not isinstance(doc, dict):
         raise P.ParamError("expected a JSON object of parameter names and values")
     controller = doc.get("controller") if "values" in doc else None

@@ -210,12 +210,14 @@ class LabControls:
             self._tell(event.client, "Not applied", str(exc), "yellow")
 
     def _on_param(self, event, name: str) -> None:
-        value = float(self.params[name].value)
+        # Read and queue under one lock: callbacks run in a pool, out of order, and one that
+        # read an older value must not queue it after the newest (a slider storm showed it).
         with self._lock:
+            value = float(self.params[name].value)
             if self.shown.get(name) == value:  # our own sync assignment, or no change
                 return
             self.shown[name] = value
-        self._guard(event, self.loop.set_param, name, value)
+            self._guard(event, self.loop.set_param, name, value)
 
     def _on_controller(self, event) -> None:
         name = self.controller.value
@@ -241,26 +243,29 @@ class LabControls:
             return
         self.preset_md.content = f"**{name}** — {preset.summary}\n\n{getattr(preset, 'why', '')}"
 
+    # Downloads: built in memory from this panel's own loop, sent to the asking tab only.
     def _download_csv(self, event) -> None:
         columns, rows = self.loop.run_table()
-        event.client.send_file_download("armlab-run.csv", exchange.run_csv(columns, rows).encode(),
-                                        save_immediately=True)
+        _send_download(event.client, "armlab-run.csv", exchange.run_csv(columns, rows).encode())
 
     def _download_json(self, event) -> None:
         s = self.loop.status()
-        event.client.send_file_download("armlab-params.json",
-                                        exchange.params_json(s.values, s.controller).encode(),
-                                        save_immediately=True)
+        _send_download(event.client, "armlab-params.json", exchange.params_json(s.values, s.controller).encode())
 
     def _upload(self, event) -> None:
+        """Parse in memory and queue the setting; the file never touches the disk."""
         file = event.target.value
+        name = str(file.name)[:80]
         try:
             values, controller = exchange.parse_params_json(file.content, set(CONTROLLERS))
             self.loop.set_params({**self.loop.status().values, **values}, controller)
         except P.ParamError as exc:
-            self._tell(event.client, f"{file.name} refused", str(exc), "red")
+            self._tell(event.client, f"{name} refused", str(exc), "red")
             return
-        self._tell(event.client, "Parameters loaded", f"{len(values)} values from {file.name}", "green")
+        except Exception as exc:  # whatever a file holds, it must not reach further than a message
+            self._tell(event.client, f"{name} refused", f"unreadable: {type(exc).__name__}", "red")
+            return
+        self._tell(event.client, "Parameters loaded", f"{len(values)} values from {name}", "green")
 
     # --- keeping in step with the loop (the app's pump thread) ----------------------------------------
     def sync(self, status: LabStatus) -> None:
@@ -298,6 +303,15 @@ class LabControls:
     def _tell(client, title: str, body: str, color: str) -> None:
         if client is not None:
             client.add_notification(title, body, color=color, auto_close_seconds=None if color == "red" else 6.0)
+
+
+def _send_download(client, filename: str, content: bytes) -> None:
+    if client is None:
+        return
+    try:
+        client.send_file_download(filename, content, save_immediately=True)
+    except Exception as exc:  # the tab closed mid-download: nobody to send it to
+        print(f"armlab lab: download {filename} not sent: {type(exc).__name__}: {exc}")
 
 
 def audience(target) -> list:

@@ -171,12 +171,14 @@ class VirtualTab:
 
     def markdown(self) -> list[str]:
         with self._lock:
-            return [g.props.get("content", "") for g in self.state.gui.values() if g.kind == "GuiMarkdownMessage"]
+            return [g.props.get("_markdown", "") for g in self.state.gui.values() if g.kind == "GuiMarkdownMessage"]
 
     async def set_value(self, label: str, value, kind: str | None = None) -> None:
         g = self.find(label, kind)
         if g is None:
             raise KeyError(label)
+        with self._lock:
+            g.props["value"] = value  # a browser shows its own change at once; the server does not echo it
         await self._send(vm.GuiUpdateMessage(g.uuid, {"value": value}))
 
     async def click(self, label: str, option: str | None = None) -> None:
