@@ -53,6 +53,10 @@ def _sort_key(metric: str, row: list, n_axes: int):
     return (0, v if LOWER_IS_BETTER.get(metric, True) else -v)
 
 
+MAX_CONCURRENT = 2  # sweeps at once in one server: sandbox mode has a panel per tab
+_RUNNING = threading.BoundedSemaphore(MAX_CONCURRENT)
+
+
 class BackgroundSweep:
     """Run one sweep at a time in a thread that waits on a worker process."""
 
@@ -75,6 +79,9 @@ class BackgroundSweep:
         with self._lock:
             if self._state.running:
                 raise P.ParamError("a sweep is already running")
+            if not _RUNNING.acquire(blocking=False):
+                raise P.ParamError(f"{MAX_CONCURRENT} sweeps are already running on this server "
+                                   "(each takes a CPU core from the live arms); try again shortly")
             self._state = SweepState(axes=list(axes), total=total, running=True)
         self._cancel.clear()
         out = Path(self._dir.name) / "lab-sweep.csv"
@@ -104,6 +111,7 @@ class BackgroundSweep:
             self._state.running = False
             self._state.error = error
             self._state.wall_s = wall
+        _RUNNING.release()
 
     def cancel(self) -> None:
         self._cancel.set()

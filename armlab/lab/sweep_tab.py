@@ -65,8 +65,10 @@ class SweepPanel:
         for name, start, stop, count in self.axis_inputs:
             if name.value == NONE:
                 continue
-            n = int(count.value)
-            p = P.BY_NAME[name.value]
+            n = min(max(1, int(count.value)), MAX_TRIALS + 1)  # a crafted count must not size an array
+            p = P.BY_NAME.get(name.value)
+            if p is None:
+                raise P.ParamError(f"unknown parameter '{str(name.value)[:40]}'")
             lo, hi = P.check_value(p.name, start.value), P.check_value(p.name, stop.value)
             axes.append(Axis(p.name, tuple(float(x) for x in np.linspace(lo, hi, max(1, n)))))
         if len({a.name for a in axes}) != len(axes):
