@@ -37,6 +37,7 @@ SPEED_RANGE = (0.1, 10.0)  # × real time
 RECORD_EVERY = 10  # steps per recorded row: 10 ms at the 1 ms timestep
 TICK_S = 0.002  # wall time between pacing checks; commands wait at most this long when running
 MAX_LAG_S = 0.25  # wall seconds behind schedule before the pace is re-anchored (frames dropped)
+CATCH_UP_S = 0.02  # wall seconds of the dropped backlog still simulated at a re-anchor
 TRIAL_RANGE_S = (0.1, 120.0)
 PULSE_RANGE = (-20.0, 20.0, 0.001, 2.0)  # N·m min, max; s min, max
 TRIAL_CHUNK = 500  # physics steps of a trial between publishes (~7 ms of CPU)
@@ -119,10 +120,13 @@ class LabLoop:
         self.model_path = model_path
         self.record_every = record_every
         self.tick_s = tick_s  # wall s between pacing checks: longer = fewer wake-ups under the GIL
+        self.drain_budget_s = math.inf  # wall s of commands applied per turn (a group sets a budget)
         self._values = P.resolve(values or {})
         self.sim = ArmSim(plant_values(self._values), model_path)  # touched only by the loop thread once started
         self.dt = self.sim.dt
         self._commands: queue.Queue[tuple[float, Callable[[], None]]] = queue.Queue()
+        self._pending: dict[str, float] | None = None  # parameter changes still open for merging
+        self._pending_lock = threading.Lock()
         self.latencies_ms: deque[float] = deque(maxlen=200)  # queue → applied, last commands
         self._events: queue.Queue[LabEvent] = queue.Queue()
         self._thread: threading.Thread | None = None
@@ -180,13 +184,37 @@ class LabLoop:
 
     # --- commands (any thread) -------------------------------------------------------------------
     def _send(self, command: Callable[[], None]) -> None:
-        self._commands.put((time.perf_counter(), command))
+        with self._pending_lock:
+            self._pending = None  # later parameter changes queue after this command
+            self._commands.put((time.perf_counter(), command))
 
     def set_param(self, name: str, value: object) -> float:
-        """Queue one parameter change; raises ParamError at once if it is not valid."""
+        """Queue one parameter change; raises ParamError at once if it is not valid.
+
+        Changes queued back to back are merged (the newest value of each name wins), so a
+        slider storm costs the loop one reconfiguration per turn, not one per message.
+        """
         v = P.check_value(name, value)
-        self._send(lambda: self._apply_values({name: v}))
+        with self._pending_lock:
+            if self._pending is None:
+                batch = self._pending = {}
+                self._commands.put((time.perf_counter(), lambda: self._apply_batch(batch)))
+            self._pending[name] = v
         return v
+
+    def _apply_batch(self, batch: dict[str, float]) -> None:
+        with self._pending_lock:
+            if self._pending is batch:
+                self._pending = None  # sealed: what comes next goes into a new batch
+            changes = dict(batch)
+        refused = []
+        for name, v in changes.items():  # one by one: a refused value does not take others with it
+            try:
+                self._apply_values({name: v})
+            except P.ParamError as exc:
+                refused.append(str(exc))
+        if refused:
+            raise P.ParamError("; ".join(refused))
 
     def set_params(self, values: dict[str, object], controller: str | None = None,
                    reset: bool = True) -> None:
@@ -353,9 +381,10 @@ class LabLoop:
         due = self._pace.due(self._speed)
         behind = due - self.sim.time
         if behind > MAX_LAG_S * self._speed:  # CPU can't keep up: drop the backlog, not the UI
-            self._dropped += behind
-            self._pace.anchor(self.sim.time)
-            behind = 0.0
+            keep = CATCH_UP_S * self._speed  # but still move on: a starved loop must not freeze
+            self._dropped += behind - keep
+            self._pace.anchor(self.sim.time + keep)
+            behind = keep
         n = int(behind / self.dt)
         if n > 0:
             self._advance(n)
@@ -363,7 +392,10 @@ class LabLoop:
         self._publish()
 
     def _drain(self) -> None:
+        end = time.perf_counter() + self.drain_budget_s
         while not self._trial_left:  # commands after a Run trial wait until it is done
+            if time.perf_counter() > end:
+                break  # the rest next turn: in a group, the other sessions are waiting
             try:
                 item = self._commands.get_nowait()
             except queue.Empty:
@@ -551,6 +583,9 @@ class LabLoop:
             self._baseline = None
 
 
+DRAIN_BUDGET_S = 0.005  # a grouped loop's commands per turn: a slider storm stalls no other session
+
+
 class LoopGroup:
     """One thread stepping many loops in turn (sandbox mode: a session per browser tab).
 
@@ -576,6 +611,7 @@ class LoopGroup:
         return len(self._loops)
 
     def add(self, loop: LabLoop) -> None:
+        loop.drain_budget_s = DRAIN_BUDGET_S
         with self._lock:
             self._loops.append(loop)
 
