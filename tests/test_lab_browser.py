@@ -204,3 +204,39 @@ def test_presets_files_and_refusals_in_the_browser(browser, lab, tmp_path):
     assert lab.loop.wait_for(lambda s: s.values["target_deg"] == 50.0, 10)
     assert _until(lambda: lab.controls.params["target_deg"].value == 50.0)
     page.close()
+
+
+def test_sandbox_gives_each_browser_tab_its_own_arm(browser):
+    """Two real tabs on a sandbox server: each has the whole page; Play in one plays only its arm;
+    a third tab past --max-sessions reads that the lab is full."""
+    from armlab.lab.app import LabApp
+
+    app = LabApp(port=0, controller="epc", mode="sandbox", max_sessions=2).start()
+    pages = []
+    try:
+        for _ in range(2):
+            page = browser.new_page(viewport={"width": 1600, "height": 950})
+            page.goto(app.url)
+            page.get_by_role("button", name="Play").wait_for(timeout=30_000)
+            page.get_by_text("Elbow angle (deg)", exact=True).first.wait_for(timeout=10_000)
+            pages.append(page)
+        assert _until(lambda: len(app.sessions()) == 2)
+        assert all(_until(lambda p=p: _pose(p, FOREARM) is not None) for p in pages)
+        pages[0].get_by_role("button", name="Play").click()
+        first, second = (app.sessions()[k] for k in sorted(app.sessions()))
+        assert first.loop.wait_for(lambda s: s.playing and s.snapshot.time > 0.3, 20)
+        assert not second.loop.status().playing and second.loop.status().snapshot.time == 0.0
+        pages[0].get_by_role("button", name="Pause").wait_for(timeout=10_000)  # its own label changed
+        assert pages[1].get_by_role("button", name="Play").is_visible()
+
+        full = browser.new_page()
+        full.goto(app.url)
+        full.get_by_text("The lab is full (2 sessions).").wait_for(timeout=30_000)
+        pages.append(full)
+        pages.pop(0).close()  # a closed tab frees its session
+        assert _until(lambda: len(app.sessions()) == 1)
+        assert not first.loop.alive and second.loop.alive
+    finally:
+        for p in pages:
+            p.close()
+        app.stop()
