@@ -18,6 +18,7 @@ import io
 import json
 import os
 import random
+import statistics
 import subprocess
 import sys
 import threading
@@ -136,6 +137,10 @@ def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", se
     finally:
         sys.stderr = counter.inner
     after_warmup = [mb for t, mb in rss if t >= warmup] or [rss_mb()]
+    # The trend, not the swing: sessions come and go, so single samples swing by a session's
+    # worth; compare the median of the first and the last minute after warm-up.
+    window = max(1, int(60.0 / (sample_s if seconds > 30 else 1.0)))
+    trend = statistics.median(after_warmup[-window:]) - statistics.median(after_warmup[:window])
     return {
         "mode": mode, "clients": clients, "seconds": seconds, "warmup_s": warmup, "tabs": tabs,
         "peak_sessions": peak_sessions, "drained": drained,
@@ -143,6 +148,7 @@ def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", se
         "rss_mb_at_warmup": round(after_warmup[0], 1), "rss_mb_max_after_warmup": round(max(after_warmup), 1),
         "rss_mb_end": round(rss_end_connected, 1),
         "rss_growth_after_warmup_mb": round(max(after_warmup) - after_warmup[0], 1),
+        "rss_trend_mb": round(trend, 1),
         "left_behind": left,
     }
 
@@ -176,7 +182,8 @@ def format_soak(r: dict) -> str:
         f"  tracebacks printed by the server   {r['tracebacks']}",
         f"  resident memory                    {r['rss_mb_at_warmup']} MB after {r['warmup_s']:g} s warm-up, "
         f"max {r['rss_mb_max_after_warmup']} MB after, {r['rss_mb_end']} MB at the end",
-        f"  growth after warm-up               {r['rss_growth_after_warmup_mb']} MB (target <= 20)",
+        f"  growth after warm-up               {r['rss_trend_mb']} MB, median of the last minute minus the "
+        f"first (target <= 20); highest sample {r['rss_growth_after_warmup_mb']} MB above the first",
         f"  left behind once all tabs closed   {left['sessions']} sessions, {left['group_loops']} loops "
         f"in the group, threads {left['lab_threads'] or 'none'}",
     ] + ([f"  first traceback:\n{r['first_traceback']}"] if r["tracebacks"] else []))
