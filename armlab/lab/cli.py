@@ -26,7 +26,7 @@ def register_cli(subparsers) -> None:
                    help="interface to listen on (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free port)")
     p.add_argument("--preset", help="start from a named parameter set (see `armlab presets`)")
-    p.add_argument("--controller", help="start with this controller (default: the preset's, else constant)")
+    p.add_argument("--controller", help="start with this controller (default: the preset's, else epc-gsc)")
     p.add_argument("--model", help="MJCF path (default: models/elbow.xml)")
     p.add_argument("--mode", choices=("shared", "sandbox"), default="shared",
                    help="shared: one arm every browser sees and controls (default); "
@@ -42,7 +42,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from .app import LabApp
 
     values = resolve_values(args)
-    controller = args.controller or _preset_controller(args.preset) or "constant"
+    # epc-gsc by default: a newcomer who moves the target slider sees the arm follow it
+    controller = args.controller or _preset_controller(args.preset) or "epc-gsc"
     if controller not in CONTROLLERS:
         print(f"armlab: unknown controller '{controller}'; choose from {', '.join(CONTROLLERS)}", file=sys.stderr)
         return 2
