@@ -132,6 +132,9 @@ def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", se
         left = {"sessions": len(app.sessions()) - (1 if mode == "shared" else 0),
                 "group_loops": len(app.group) if app.group is not None else 0}
         rss_end_connected = rss[-1][1] if rss else rss_mb()
+        from .app import release_freed_memory
+        release_freed_memory()
+        rss_idle = rss_mb()  # every tab gone: what the churn left in the process
         app.stop()
         left["lab_threads"] = [n for n in _wait_threads(threads_before)]
     finally:
@@ -147,6 +150,7 @@ def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", se
         "tracebacks": counter.count, "first_traceback": counter.first[:2000],
         "rss_mb_at_warmup": round(after_warmup[0], 1), "rss_mb_max_after_warmup": round(max(after_warmup), 1),
         "rss_mb_end": round(rss_end_connected, 1),
+        "rss_mb_idle_after": round(rss_idle, 1),
         "rss_growth_after_warmup_mb": round(max(after_warmup) - after_warmup[0], 1),
         "rss_trend_mb": round(trend, 1),
         "left_behind": left,
@@ -181,7 +185,8 @@ def format_soak(r: dict) -> str:
         f"{t['failed_actions']} not delivered), peak {r['peak_sessions']} sessions",
         f"  tracebacks printed by the server   {r['tracebacks']}",
         f"  resident memory                    {r['rss_mb_at_warmup']} MB after {r['warmup_s']:g} s warm-up, "
-        f"max {r['rss_mb_max_after_warmup']} MB after, {r['rss_mb_end']} MB at the end",
+        f"max {r['rss_mb_max_after_warmup']} MB after, {r['rss_mb_end']} MB at the end, "
+        f"{r['rss_mb_idle_after']} MB once every tab had gone",
         f"  growth after warm-up               {r['rss_trend_mb']} MB, median of the last minute minus the "
         f"first (target <= 20); highest sample {r['rss_growth_after_warmup_mb']} MB above the first",
         f"  left behind once all tabs closed   {left['sessions']} sessions, {left['group_loops']} loops "
