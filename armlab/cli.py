@@ -38,7 +38,7 @@ def resolve_values(args) -> dict[str, float]:
     return P.resolve(*layers)
 
 
-def _preset_controller(name: str | None) -> str | None:
+def preset_controller(name: str | None) -> str | None:
     if not name:
         return None
     from .presets import PRESETS
@@ -56,7 +56,7 @@ def cmd_run(args) -> int:
     from .trial import run_trial
 
     if args.controller is None:  # the preset's figure shows a controller; else the baseline
-        args.controller = _preset_controller(args.preset) or "constant"
+        args.controller = preset_controller(args.preset) or "constant"
     if args.controller not in CONTROLLERS:
         return _fail(f"unknown controller '{args.controller}'; choose from {', '.join(CONTROLLERS)}")
     if not (args.duration > 0 and math.isfinite(args.duration)):

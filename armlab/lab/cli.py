@@ -37,13 +37,13 @@ def register_cli(subparsers) -> None:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from ..cli import resolve_values
+    from ..cli import preset_controller, resolve_values
     from ..controllers import CONTROLLERS
     from .app import LabApp
 
     values = resolve_values(args)
     # epc-gsc by default: a newcomer who moves the target slider sees the arm follow it
-    controller = args.controller or _preset_controller(args.preset) or "epc-gsc"
+    controller = args.controller or preset_controller(args.preset) or "epc-gsc"
     if controller not in CONTROLLERS:
         print(f"armlab: unknown controller '{controller}'; choose from {', '.join(CONTROLLERS)}", file=sys.stderr)
         return 2
@@ -74,12 +74,3 @@ def cmd_serve(args: argparse.Namespace) -> int:
         app.stop()
     return 0
 
-
-def _preset_controller(name: str | None) -> str | None:
-    if not name:
-        return None
-    try:
-        from ..presets import PRESETS
-    except ImportError:
-        return None
-    return getattr(PRESETS.get(name), "controller", None)
