@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from waiting import until as _until
 
 CHROMIUM = os.environ.get("ARMLAB_CHROMIUM", "/usr/bin/chromium")
 FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -49,16 +50,6 @@ def lab():
     app = LabApp(port=0, controller="epc").start()
     yield app
     app.stop()
-
-
-def _until(fn, timeout=20.0, every=0.1):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = fn()
-        if v:
-            return v
-        time.sleep(every)
-    return fn()
 
 
 def _pose(page, node: str):

@@ -18,18 +18,9 @@ from armlab.controllers import CONTROLLERS
 from armlab.lab import exchange
 from armlab.lab.app import LabApp
 from armlab.lab.wsclient import TabPool
+from waiting import until as _until
 
 TARGET = "Target angle (deg)"
-
-
-def _until(fn, timeout=20.0, every=0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = fn()
-        if v:
-            return v
-        time.sleep(every)
-    return fn()
 
 
 def _lab_threads() -> list[str]:

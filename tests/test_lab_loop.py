@@ -21,15 +21,7 @@ from armlab.lab.app import LabApp
 from armlab.lab.loop import LabLoop
 from armlab.sim import Snapshot
 from armlab.trial import run_trial
-
-
-def _wait(predicate, timeout=20.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
+from waiting import until as _wait
 
 
 @pytest.fixture
