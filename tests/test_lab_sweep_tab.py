@@ -1,0 +1,50 @@
+"""The lab's Sweep tab end to end on a server: run from the panel, see the result, load a row."""
+
+from types import SimpleNamespace
+
+import pytest
+
+from armlab.lab.app import LabApp
+from waiting import until
+
+
+@pytest.fixture
+def app():
+    lab = LabApp(host="127.0.0.1", port=0, controller="epc").start()
+    yield lab
+    lab.stop()
+
+
+def _press(panel, label):
+    panel._on_button(SimpleNamespace(target=SimpleNamespace(value=label), client=None))
+
+
+def test_sweep_tab_runs_shows_and_loads_the_best_row(app):
+    panel = app.sweep
+    (name1, start1, stop1, n1), (name2, *_rest) = panel.axis_inputs
+    name1.value, start1.value, stop1.value, n1.value = "antagonist_activation", 0.05, 0.3, 3
+    name2.value = "(none)"
+    panel.duration.value = 1.0
+    panel.metric.value = "steady_state_error_deg"
+    _press(panel, "Run sweep")
+    assert until(lambda: not panel.runner.state().running and panel.runner.state().done == 3, 120)
+    panel.sync()
+    assert panel.image.visible
+    ranked = panel.runner.ranked("steady_state_error_deg")
+    assert panel.best.value.startswith(f"antagonist_activation={ranked[0][0]:g}")
+    # loading the second-best row changes the live arm's setting through the loop
+    panel.best.value = panel.best.options[1]
+    panel._on_load(SimpleNamespace(client=None))
+    want = ranked[1][0]
+    assert until(lambda: abs(app.loop.status().values["antagonist_activation"] - want) < 1e-12, 10)
+
+
+def test_sweep_tab_refuses_a_grid_that_is_too_big(app):
+    panel = app.sweep
+    name1, start1, stop1, n1 = panel.axis_inputs[0]
+    name1.value, n1.value = "target_deg", 150
+    name2 = panel.axis_inputs[1][0]
+    name2.value = "antagonist_activation"
+    panel.axis_inputs[1][3].value = 2
+    _press(panel, "Run sweep")
+    assert not panel.runner.state().running and panel.runner.state().total == 0
