@@ -11,7 +11,7 @@ output equals EPC's; a stretched or lengthening muscle is excited more.
 from __future__ import annotations
 
 from .epc import EpcController
-from .gsc import GainScheduledPid, PidClock, Schedule, clip_activation
+from .gsc import GscMixin, Schedule, clip_activation
 
 
 class FepcController(EpcController):
@@ -47,7 +47,7 @@ class FepcController(EpcController):
         return {**super().signals(), "reflex.flexor": self.reflex[0], "reflex.extensor": self.reflex[1]}
 
 
-class FepcGscController(FepcController):
+class FepcGscController(GscMixin, FepcController):
     """FEPC and the gated GSC at the same time (the paper reports this coupling unstable)."""
 
     name = "fepc-gsc"
@@ -56,13 +56,11 @@ class FepcGscController(FepcController):
 
     def reset(self, values, model_path=None):
         super().reset(values, model_path)
-        self.pid = GainScheduledPid(Schedule.from_values(values), self.feedforward[0])
-        self.clock = PidClock(self.target)
+        self._start_gsc(Schedule.from_values(values))
 
     def set_target(self, target_deg):
         super().set_target(target_deg)
-        self.clock.target = self.target
-        self.pid.set_feedforward(self.feedforward[0])
+        self._follow_target_gsc()
 
     def compute(self, snap):
         e, e_dot, dt = self.clock(snap)

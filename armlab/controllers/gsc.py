@@ -129,7 +129,21 @@ class PidClock:
         return self.target - snap.angle, -snap.velocity, dt
 
 
-class EpcGscController(EpcController):
+class GscMixin:
+    """The gated GSC on the flexor, for every controller that adds it to EPC or FEPC: built at
+    reset, moved with the target. Needs ``target`` and ``feedforward`` from the EPC base."""
+
+    def _start_gsc(self, schedule: Schedule) -> None:
+        self.schedule = schedule
+        self.pid = GainScheduledPid(schedule, self.feedforward[0])
+        self.clock = PidClock(self.target)
+
+    def _follow_target_gsc(self) -> None:
+        self.clock.target = self.target
+        self.pid.set_feedforward(self.feedforward[0])
+
+
+class EpcGscController(GscMixin, EpcController):
     """EPC feedforward on both muscles plus the gated, gain-scheduled PID on the flexor."""
 
     name = "epc-gsc"
@@ -138,15 +152,13 @@ class EpcGscController(EpcController):
 
     def reset(self, values, model_path=None):
         super().reset(values, model_path)
-        self.pid = GainScheduledPid(Schedule.from_values(values), self.feedforward[0])
-        self.clock = PidClock(self.target)
+        self._start_gsc(Schedule.from_values(values))
 
     def set_target(self, target_deg):
         """New feedforward for the new target; the integrator keeps what it has learnt of the
         model's error, so a slowly moving target is tracked without restarting it."""
         super().set_target(target_deg)
-        self.clock.target = self.target
-        self.pid.set_feedforward(self.feedforward[0])
+        self._follow_target_gsc()
 
     def compute(self, snap):
         e, e_dot, dt = self.clock(snap)

@@ -9,25 +9,23 @@ from __future__ import annotations
 import math
 
 from .fepc import FepcController
-from .gsc import GainScheduledPid, PidClock, Schedule, clip_activation
+from .gsc import GscMixin, Schedule, clip_activation
 
 
-class _Segmented(FepcController):
+class _Segmented(GscMixin, FepcController):
     groups = ("activation", "model_error", "fepc", "gsc", "scheme")
 
     def reset(self, values, model_path=None):
         super().reset(values, model_path)
-        self.schedule = Schedule.from_values(values)
-        self.pid = GainScheduledPid(self.schedule, self.feedforward[0])
-        self.clock = PidClock(self.target)
+        self._start_gsc(Schedule.from_values(values))
         self.segment = 0
         self.switch_time = math.nan
 
     def set_target(self, target_deg):
         """A new target is a new step: back to FEPC alone until the switch condition holds."""
         super().set_target(target_deg)
-        self.clock.target = self.target
-        self.pid = GainScheduledPid(self.schedule, self.feedforward[0])
+        self._follow_target_gsc()
+        self.pid.reset()  # the PID starts over with the new step
         self.segment = 0
         self.switch_time = math.nan
 

@@ -338,8 +338,6 @@ def status_text(s: LabStatus) -> str:
 
 
 def _presets() -> dict:
-    try:
-        from ..presets import PRESETS
-    except ImportError:
-        return {}
+    from ..presets import PRESETS
+
     return dict(PRESETS)

@@ -26,11 +26,8 @@ from ..controllers import CONTROLLERS, make_controller
 from ..sim import ArmSim, Snapshot
 from .program import TargetProgram
 
-try:  # the plant also carries the payload the EPC predictor is not told about (model_error.*)
-    from ..controllers.epc import plant_values
-except ImportError:  # a build without the EPC family
-    def plant_values(values: dict[str, float]) -> dict[str, float]:
-        return dict(values)
+from ..metrics import step_info
+from ..plant import plant_values  # the plant also carries the payload EPC is not told about
 from .record import RunRecord
 
 SPEED_RANGE = (0.1, 10.0)  # × real time
@@ -314,13 +311,9 @@ class LabLoop:
         return [columns[i] for i in keep], rows[:, keep]
 
     def step_metrics(self) -> dict | None:
-        """DESIGN §4 metrics of the step being answered now, or None (no step / no metrics module)."""
+        """DESIGN §4 metrics of the step being answered now, or None (no step to measure)."""
         step, status = self._step, self._status
         if status.program.kind == "sine":
-            return None
-        try:
-            from ..metrics import step_info
-        except ImportError:
             return None
         columns, rows = self.record.since("time", step.start_s)
         if len(rows) < 3:

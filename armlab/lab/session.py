@@ -12,10 +12,12 @@ from pathlib import Path
 
 import viser
 
+from ..plant import plant_values
 from .gui import LabControls, audience
 from .loop import LabLoop
 from .plots import MAX_POINTS, LivePlots
 from .scene import MujocoScene
+from .sweep_tab import SweepPanel
 
 LIVE_WINDOW_S = 10.0  # rolling plot window while the arm runs live
 
@@ -36,12 +38,8 @@ def format_metrics(m: dict | None) -> str:
     )
 
 
-def _sweep_panel(target, loop: LabLoop, panel):
-    """The Sweep tab beside the plots, when this build has it (``armlab.lab.sweep_tab``)."""
-    try:
-        from .sweep_tab import SweepPanel
-    except ImportError:
-        return None
+def _sweep_panel(target, loop: LabLoop, panel) -> SweepPanel:
+    """The Sweep tab beside the plots."""
     with panel.add_tab("Sweep", viser.Icon.GRID_DOTS):
         return SweepPanel(target, loop)
 
@@ -76,8 +74,7 @@ class LabSession:
         if s.version == self._last_version:
             return
         self._last_version = s.version
-        v = s.values
-        payload = v.get("payload_kg", 0.0) + v.get("model_error.payload_kg", 0.0)
+        payload = plant_values(s.values)["payload_kg"]  # what the simulated hand carries
         self.scene.update(s.snapshot.angle, math.radians(s.target_deg), s.snapshot.activation, payload > 0)
         self.frames += 1
 
@@ -100,8 +97,7 @@ class LabSession:
         metrics = format_metrics(self.loop.step_metrics())
         if metrics != self.metrics_md.content:
             self.metrics_md.content = metrics
-        if self.sweep is not None:
-            self.sweep.sync()
+        self.sweep.sync()
         for ev in self.loop.pop_events():
             self.controls.notify_all(ev.title, ev.message, ev.kind)
 
@@ -118,6 +114,5 @@ class LabSession:
         if self.closed:
             return
         self.closed = True
-        if self.sweep is not None:
-            self.sweep.close()
+        self.sweep.close()
         self.loop.stop()
