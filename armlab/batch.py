@@ -1,8 +1,9 @@
 """Many arms stepped together: the Thelen math vectorised with numpy across the batch.
 
 Each arm keeps its own ``MjData`` (and shares an ``MjModel`` with the arms of the same plant
-setting); the muscles of all arms are one (N, 2) array per quantity. The step order is exactly
-``ArmSim``'s, so a batched trial and a single one agree to rounding. The per-arm Python work is
+setting); the muscles of all arms are one (N, 2) array per quantity. The muscles advance with
+``ArmSim``'s scheme, the same functions of :mod:`armlab.stepping` on arrays, so a batched trial
+and a single one agree to rounding. The per-arm Python work is
 the two MuJoCo calls; everything else is a fixed number of numpy operations per step.
 """
 
@@ -18,7 +19,8 @@ import numpy as np
 from . import muscle as M
 from .data_fields import DataFields
 from .plant import apply_plant_params, load_physics_model, moment_arms, muscle_models
-from .sim import RANGE_MARGIN_RAD
+from .sim import CONTROL_PERIOD_S, RANGE_MARGIN_RAD, physics_substeps
+from .stepping import ARRAY, advance_activation, advance_fiber_length
 
 from .muscle import _E_KPE_M1, _FV_ECC, _FV_UPPER, _INV_AF  # the scalar model's folded constants
 
@@ -60,10 +62,9 @@ class BatchMuscles:
         self.toe_slope = self.toe_scale * self.toe_rate
         self.consts = _Constants(self.f0.shape)
 
-    def evaluate(self, a: np.ndarray, lm: np.ndarray, lmt: np.ndarray):
-        """(tendon force N, fiber velocity m/s, pennation rad, tendon length m, ∂v/∂lM 1/s).
-
-        All arguments and results (N, 2). Branches become masks; a branch's formula is only
+    def evaluate(self, a: np.ndarray, lm: np.ndarray, lmt: np.ndarray) -> M.MuscleEval:
+        """``MuscleModel.evaluate`` of every muscle; all arguments and fields (N, 2).
+ Branches become masks; a branch's formula is only
         used where the scalar code would take it, so the two agree to rounding. Written for
         numpy's per-call cost, which dominates at these sizes: constants are (N, 2) arrays and
         temporaries are updated in place.
@@ -154,8 +155,15 @@ class BatchMuscles:
         dv_dlm = dv_df * df
         dv_dlm += dfl
         dv_dlm *= self.vmax_ms
+        dv_dlmt = dv_df * t_slope  # lMT moves only the tendon
+        dv_dlmt /= cos_a
+        dv_dlmt *= self.vmax_ms
+        dv_da = c.fv_a * v  # a scales ṽ through (0.25 + 0.75a) and a·fL
+        dv_da /= scale
+        dv_da += dv_dafl * fl
+        dv_da *= self.vmax_ms
         v *= self.vmax_ms
-        return ft * self.f0, v, alpha, lt, dv_dlm
+        return M.MuscleEval(ft * self.f0, v, alpha, lt, dv_dlm, dv_dlmt, dv_da)
 
     def activation_rate(self, u: np.ndarray, a: np.ndarray) -> np.ndarray:
         """da/dt (1/s), (N, 2): ``muscle.activation_rate`` with both branches as arrays."""
@@ -172,7 +180,9 @@ class BatchMuscles:
 class BatchSim:
     """N arms, each with its own parameter values. Arrays are (N,) per joint, (N, 2) per muscle."""
 
-    def __init__(self, values: list[dict[str, float]], model_path: str | Path | None = None):
+    def __init__(self, values: list[dict[str, float]], model_path: str | Path | None = None,
+                 physics_dt: float | None = None):
+        """``physics_dt`` (s) overrides the model's timestep, as in ``ArmSim``."""
         if not values:
             raise ValueError("a batch needs at least one arm")
         self.n = len(values)
@@ -182,6 +192,7 @@ class BatchSim:
         # a diverged arm must keep its non-finite state for the vectorised check to see;
         # MuJoCo would otherwise reset it, which only a per-arm look at time reveals
         template.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        self.substeps = physics_substeps(template, physics_dt, model_path or "models/elbow.xml")
         shared: dict[tuple[float, float], mujoco.MjModel] = {}  # one model per plant setting
         for v in values:
             key = (v["friction_loss"], v["payload_kg"])
@@ -192,8 +203,8 @@ class BatchSim:
             self.models.append(shared[key])
             self.datas.append(mujoco.MjData(shared[key]))
         self.index = index
-        self.dt = float(self.models[0].opt.timestep)
-        self._dt = np.full((self.n, 2), self.dt)
+        self.physics_dt = float(template.opt.timestep)
+        self.dt = CONTROL_PERIOD_S  # one step() call
         self._scalar_muscles = [muscle_models(v) for v in values]  # for reset's static solve
         self.muscles = BatchMuscles(self._scalar_muscles)
         kf, ke = index.ten_j_entries
@@ -232,7 +243,7 @@ class BatchSim:
         self._refresh(lmt)
 
     def step(self, u: np.ndarray) -> None:
-        """Advance every live arm one timestep with excitations ``u`` (N, 2)."""
+        """Advance every live arm one control period with excitations ``u`` (N, 2), held."""
         c = self.muscles.consts
         if not np.isfinite(u).all():
             # as ArmSim.step: a divergence, not clipped to [0, 1]; the arm is not stepped with it
@@ -241,36 +252,32 @@ class BatchSim:
                 self._diverge({i: "a controller returned a non-finite excitation"
                                for i in np.flatnonzero(bad)}, self.time)
         u = np.minimum(np.maximum(u, c.zero), c.one)
-        self.fields.set("ctrl", self.eval[0])
+        for _ in range(self.substeps):
+            self._physics_step(u)
+
+    def _physics_step(self, u: np.ndarray) -> None:
+        """One physics step of every live arm, in the order of :mod:`armlab.stepping`."""
+        self.fields.set("ctrl", self.eval.tendon_force)
         step1, step2 = mujoco.mj_step1, mujoco.mj_step2
-        # mj_step1 needs only qpos/qvel, so the skeleton can finish its whole step before the
-        # muscle states advance; the order of operations per arm is ArmSim's.
         for m, d in self._arms:
             step2(m, d)
             step1(m, d)
         # A batch's MjData outgrow the core's cache; stepping them in the opposite order next
         # time starts with the arms still cached (arms are independent: order is free)
         self._arms.reverse()
-        dt = self._dt
-        act = self.muscles.activation_rate(u, self.act)
-        act *= dt
-        act += self.act
-        np.minimum(np.maximum(act, c.min_activation, out=act), c.one, out=act)
-        # linearly implicit Euler on the fiber length, as ArmSim.step (explicit where ∂v/∂lM ≥ 0)
-        implicit = np.minimum(self.eval[4], c.zero)
-        implicit *= dt
-        np.subtract(c.one, implicit, out=implicit)
-        lm = dt * self.eval[1]
-        lm /= implicit
-        lm += self.lm
-        np.maximum(lm, self.muscles.min_fiber_length, out=lm)
+        dt, mus = self.physics_dt, self.muscles
+        lmt = self.fields.get("ten_length")
+        with np.errstate(all="ignore"):  # a blown-up arm's NaNs are caught in _refresh
+            act = advance_activation(u, self.act, mus.tau_act, mus.tau_deact, dt, ARRAY)
+            lm = advance_fiber_length(self.lm, self.eval, lmt - self.lmt, act - self.act,
+                                      mus.min_fiber_length, dt, ARRAY)
         t_before = self.time
         if self.diverged.any():  # diverged arms keep their last state
             keep = self.diverged[:, None]
             act, lm, u = (np.where(keep, old, new) for old, new in ((self.act, act), (self.lm, lm), (self.u, u)))
         self.act, self.lm, self.u = act, lm, u
-        self.time = t_before + self.dt
-        self._refresh(self.fields.get("ten_length"), t_before)
+        self.time = t_before + dt
+        self._refresh(lmt, t_before)
 
     def _refresh(self, lmt: np.ndarray, t_before: float = 0.0) -> None:
         """Muscles evaluated at the new state, the joints read, and the arms that failed in

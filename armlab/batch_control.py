@@ -286,10 +286,11 @@ def batch_controller(name: str, values: list[dict[str, float]], model_path=None)
 
 
 def run_batch(values: list[dict[str, float]], controller: str, duration_s: float,
-              model_path: str | Path | None = None) -> dict:
+              model_path: str | Path | None = None, physics_dt: float | None = None) -> dict:
     """Run one trial per entry of ``values`` together. Returns time (T,), angle_deg (T, N),
-    diverged (N,), messages, and the metrics of each arm (a list of dicts)."""
-    sim = BatchSim([plant_values(v) for v in values], model_path)
+    diverged (N,), messages, and the metrics of each arm (a list of dicts). ``physics_dt`` (s)
+    overrides the model's timestep; the controllers still run every 1 ms."""
+    sim = BatchSim([plant_values(v) for v in values], model_path, physics_dt)
     ctrl, scalar = batch_controller(controller, values, model_path)
     init = [c.initial_activation() for c in scalar]
     act = None if all(a is None for a in init) else np.array(

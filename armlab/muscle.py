@@ -1,9 +1,8 @@
 """Thelen 2003 musculotendon model, as OpenSim's ``Thelen2003Muscle`` implements it.
 
-The fiber-length ODE is stiff at low activation (the force-velocity curve is steep when a·fL
-is small): explicit Euler at 1 ms chatters for an antagonist near a = 0.01 that is being
-stretched. ``evaluate`` therefore also returns ∂v/∂lM, and the simulation advances lM by
-linearly implicit Euler, lM += dt·v/(1 − dt·∂v/∂lM) (for ∂v/∂lM < 0).
+The fiber-length ODE is stiff (its time constant is about one 1 ms step, far less at low
+activation), so ``evaluate`` also returns the slopes of the fiber velocity that the stepping
+scheme (:mod:`armlab.stepping`) needs for a linearly implicit step.
 
 Every curve is a pure function of normalized quantities (lengths in optimal fiber lengths L0,
 strains dimensionless, forces in max isometric force F0, velocities in Vmax·L0). Scalar math
@@ -15,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from scipy.optimize import brentq
 
@@ -120,6 +120,19 @@ def activation_rate(excitation: float, activation: float, tau_act: float, tau_de
     return (excitation - activation) * (0.5 + 1.5 * activation) / tau_deact
 
 
+class MuscleEval(NamedTuple):
+    """One muscle's equilibrium-tendon state at (a, lM, lMT), with the slopes of its fiber
+    velocity vM that the stepping scheme needs. Floats for one muscle, arrays for a batch."""
+
+    tendon_force: float  # N
+    fiber_velocity: float  # m/s
+    pennation: float  # rad
+    tendon_length: float  # m
+    dv_dlm: float  # ∂vM/∂lM at fixed a and lMT, 1/s
+    dv_dlmt: float  # ∂vM/∂lMT at fixed a and lM, 1/s
+    dv_da: float  # ∂vM/∂a at fixed lM and lMT, m/s
+
+
 # --- One muscle ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class MuscleParams:
@@ -164,12 +177,11 @@ class MuscleModel:
         self._klin_off = TENDON_F_TOE - self.klin * self.toe
         self._h2 = self.thickness * self.thickness
 
-    def evaluate(self, a: float, lm: float, lmt: float) -> tuple[float, float, float, float, float]:
+    def evaluate(self, a: float, lm: float, lmt: float) -> MuscleEval:
         """Equilibrium-tendon state at (activation, fiber length m, MTU length m).
 
-        Returns (tendon force N, fiber velocity m/s, pennation rad, tendon length m,
-        ∂(fiber velocity)/∂(fiber length) 1/s at fixed a and lmt). Inlined copies of the curves
-        above, because this runs twice per 1 ms step; tests hold it to them.
+        Inlined copies of the curves above, because this runs twice per 1 ms step; tests hold
+        it to them and its slopes to finite differences.
         """
         h = self.thickness
         if h > 0.0:
@@ -230,7 +242,12 @@ class MuscleModel:
             df = -dft * self._inv_ls / (cos_a * cos_a) - ft * self._h2 / (w * w * w) - dfpe * inv_l0
         dfl = -2.0 / FL_SHAPE_GAMMA * x * fl * inv_l0
         vmax = self.vmax_ms
-        return ft * self.f0, v * vmax, alpha, lt, (dv_df * df + dv_dafl * a * dfl) * vmax
+        # lMT moves only the tendon: ∂F/∂lMT = fT'/(Ls cos α); a scales ṽ through (0.25 + 0.75a)
+        # and a·fL
+        return MuscleEval(
+            ft * self.f0, v * vmax, alpha, lt, (dv_df * df + dv_dafl * a * dfl) * vmax,
+            dv_df * dft * self._inv_ls / cos_a * vmax, (0.75 * v / scale + dv_dafl * fl) * vmax,
+        )
 
     def activation_rate(self, u: float, a: float) -> float:
         return activation_rate(u, a, self.tau_act, self.tau_deact)

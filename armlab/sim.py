@@ -1,11 +1,9 @@
-"""One arm: the MuJoCo skeleton driven by two Thelen muscles, stepped at the model's timestep.
+"""One arm: the MuJoCo skeleton driven by two Thelen muscles.
 
-Step order (Euler for activation, linearly implicit Euler for fiber length, MuJoCo's own
-integrator for the skeleton):
-the tendon forces computed at the current state drive ``mj_step2``; then activation and fiber
-length advance with the derivatives of that same state; ``mj_step1`` brings the kinematics to
-the new state, where the muscles are evaluated once and cached — for the snapshot and for the
-next step's forces alike.
+``step`` advances one control period (1 ms: the controllers run at 1 kHz whatever the
+physics step) in ``substeps`` physics steps of the model's timestep, the excitations held.
+Each physics step follows :mod:`armlab.stepping`; the muscles are evaluated once at the new
+state and cached, for the snapshot and for the next step's forces alike.
 """
 
 from __future__ import annotations
@@ -17,11 +15,28 @@ from pathlib import Path
 import mujoco
 
 from . import params as P
-from .muscle import MIN_ACTIVATION, activation_rate
-from .plant import MUSCLES, apply_plant_params, load_model, moment_arms, muscle_models
+from .muscle import MIN_ACTIVATION, MuscleEval
+from .plant import MUSCLES, ModelError, apply_plant_params, load_model, moment_arms, muscle_models
+from .stepping import advance_activation, advance_fiber_length
 
 # An angle this far past the joint's range means the soft limit gave way, not contact.
 RANGE_MARGIN_RAD = math.radians(2.0)
+CONTROL_PERIOD_S = 0.001  # the controllers' period (1 kHz) and the recorded rows' spacing
+
+
+def physics_substeps(model: mujoco.MjModel, physics_dt: float | None, where: object = "model") -> int:
+    """Physics steps per control period; sets ``model.opt.timestep`` to ``physics_dt`` if given.
+
+    The timestep must divide the 1 ms control period (1, 0.5, 0.25, 0.1, 0.05 ms, ...).
+    """
+    if physics_dt is not None:
+        model.opt.timestep = physics_dt
+    dt = float(model.opt.timestep)
+    n = round(CONTROL_PERIOD_S / dt) if dt > 0 else 0
+    if n < 1 or abs(n * dt - CONTROL_PERIOD_S) > 1e-12:
+        raise ModelError(f"{where}: timestep {dt * 1e3:g} ms must divide the controllers' 1 ms period "
+                         "(e.g. 1, 0.5, 0.25, 0.1 or 0.05 ms)")
+    return n
 
 
 class Snapshot(NamedTuple):
@@ -84,10 +99,14 @@ _PAIRS = frozenset(Snapshot._fields[3:])
 class ArmSim:
     """The elbow plant with its two muscles. Owns one ``MjModel``/``MjData``; not thread-safe."""
 
-    def __init__(self, values: dict[str, float] | None = None, model_path: str | Path | None = None):
+    def __init__(self, values: dict[str, float] | None = None, model_path: str | Path | None = None,
+                 physics_dt: float | None = None):
+        """``physics_dt`` (s) overrides the model's timestep, e.g. for a run's fine-step limit."""
         self.model, self.index = load_model(model_path)
+        self.substeps = physics_substeps(self.model, physics_dt, model_path or "models/elbow.xml")
         self.data = mujoco.MjData(self.model)
-        self.dt = float(self.model.opt.timestep)
+        self.physics_dt = float(self.model.opt.timestep)
+        self.dt = CONTROL_PERIOD_S  # one step() call
         # views into MjData stay valid for its lifetime; fetching them per step costs more
         self._ctrl, self._qpos, self._ten = self.data.ctrl, self.data.qpos, self.data.ten_length
         self.diverged = False
@@ -135,7 +154,7 @@ class ArmSim:
             self._evaluate()
         except (OverflowError, ValueError, ZeroDivisionError) as exc:
             self.lm = [m.min_fiber_length for m in self.muscles]
-            self._eval_f = self._eval_e = (math.nan,) * 5
+            self._eval_f = self._eval_e = MuscleEval(*(math.nan,) * len(MuscleEval._fields))
             self._diverge(f"muscle model cannot start from rest here: {exc}")
 
     def _lmt(self) -> tuple[float, float]:
@@ -150,44 +169,45 @@ class ArmSim:
         self._eval_e = me.evaluate(self.act[1], self.lm[1], le)
 
     def step(self, u_flexor: float, u_extensor: float) -> bool:
-        """Advance one timestep with these excitations (clipped to [0, 1]). False once diverged."""
+        """Advance one control period with these excitations (clipped to [0, 1]). False once diverged."""
         if self.diverged:
             return False
         if u_flexor - u_flexor != 0.0 or u_extensor - u_extensor != 0.0:  # NaN or ±inf
             return self._diverge(f"a controller returned a non-finite excitation ({u_flexor}, {u_extensor})")
         u_f = 0.0 if u_flexor < 0.0 else 1.0 if u_flexor > 1.0 else u_flexor
         u_e = 0.0 if u_extensor < 0.0 else 1.0 if u_extensor > 1.0 else u_extensor
+        self.u[0] = u_f
+        self.u[1] = u_e
+        for _ in range(self.substeps):
+            if not self._physics_step(u_f, u_e):
+                return False
+        return True
+
+    def _physics_step(self, u_f: float, u_e: float) -> bool:
+        """One physics step in the order of :mod:`armlab.stepping`."""
         # Hot path: views and constants held in locals; attribute lookups on MjData build views.
-        model, data, dt = self.model, self.data, self.dt
+        model, data, dt = self.model, self.data, self.physics_dt
         ef, ee = self._eval_f, self._eval_e
         t_before = data.time
-        ctrl = self._ctrl
+        ctrl, ten, (tf, te) = self._ctrl, self._ten, self._tendon_ids
+        lmt_f, lmt_e = float(ten[tf]), float(ten[te])
         ctrl[self._act_ids[0]] = ef[0]
         ctrl[self._act_ids[1]] = ee[0]
         mujoco.mj_step2(model, data)
-        mf, me = self.muscles
-        act, lm = self.act, self.lm
-        af = act[0] + dt * activation_rate(u_f, act[0], mf.tau_act, mf.tau_deact)
-        ae = act[1] + dt * activation_rate(u_e, act[1], me.tau_act, me.tau_deact)
-        af = MIN_ACTIVATION if af < MIN_ACTIVATION else 1.0 if af > 1.0 else af
-        ae = MIN_ACTIVATION if ae < MIN_ACTIVATION else 1.0 if ae > 1.0 else ae
-        # linearly implicit Euler on the stiff fiber ODE (see armlab.muscle); explicit where
-        # ∂v/∂lM ≥ 0, which is the slow, physically unstable direction
-        jf, je = ef[4], ee[4]
-        lf = lm[0] + dt * ef[1] / (1.0 - dt * jf if jf < 0.0 else 1.0)
-        le = lm[1] + dt * ee[1] / (1.0 - dt * je if je < 0.0 else 1.0)
-        lf = lf if lf > mf.min_fiber_length else mf.min_fiber_length
-        le = le if le > me.min_fiber_length else me.min_fiber_length
-        act[0], act[1], lm[0], lm[1] = af, ae, lf, le
-        self.u[0] = u_f
-        self.u[1] = u_e
         mujoco.mj_step1(model, data)
         if data.time <= t_before:  # MuJoCo resets the data, silently but for a warning, on a bad state
             return self._diverge(f"MuJoCo found a non-finite or huge state at t={t_before:.3f} s and reset it")
-        ten = self._ten
+        mf, me = self.muscles
+        act, lm = self.act, self.lm
+        new_f, new_e = float(ten[tf]), float(ten[te])
         try:
-            ef = self._eval_f = mf.evaluate(af, lf, float(ten[self._tendon_ids[0]]))
-            ee = self._eval_e = me.evaluate(ae, le, float(ten[self._tendon_ids[1]]))
+            af = advance_activation(u_f, act[0], mf.tau_act, mf.tau_deact, dt)
+            ae = advance_activation(u_e, act[1], me.tau_act, me.tau_deact, dt)
+            lf = advance_fiber_length(lm[0], ef, new_f - lmt_f, af - act[0], mf.min_fiber_length, dt)
+            le = advance_fiber_length(lm[1], ee, new_e - lmt_e, ae - act[1], me.min_fiber_length, dt)
+            act[0], act[1], lm[0], lm[1] = af, ae, lf, le
+            ef = self._eval_f = mf.evaluate(af, lf, new_f)
+            ee = self._eval_e = me.evaluate(ae, le, new_e)
         except (OverflowError, ValueError, ZeroDivisionError) as exc:
             return self._diverge(f"muscle model failed: {exc}")
         check = lf + le + ef[0] + ee[0] + ef[1] + ee[1]

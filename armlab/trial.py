@@ -66,15 +66,18 @@ def run_trial(
     model_path: str | Path | None = None,
     record_every: int = 1,
     sim: ArmSim | None = None,
+    physics_dt: float | None = None,
 ) -> Trial:
     """Reset the arm at ``initial_deg`` and run ``controller`` for ``duration_s`` seconds.
 
     The controller sees ``values``; the plant runs with :func:`plant_values` of them, i.e. it
     also carries ``model_error.payload_kg``, the payload EPC's predictor does not know.
+    ``physics_dt`` (s) overrides the model's timestep (a new ``ArmSim`` only); rows stay 1 ms
+    apart and the controller runs every 1 ms.
     """
     plant = plant_values(values)
     if sim is None:
-        sim = ArmSim(plant, model_path)
+        sim = ArmSim(plant, model_path, physics_dt)
     else:
         sim.configure(plant)
     ctrl = make_controller(controller)

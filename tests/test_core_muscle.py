@@ -70,7 +70,7 @@ def test_max_shortening_speed(a):
     assert M.fiber_velocity_norm(a, 1.0, 0.0) == pytest.approx(-(0.25 + 0.75 * a), rel=1e-12)
     m = M.MuscleModel(M.MuscleParams(900.0, 0.1, 0.05, 0.0, max_contraction_velocity=8.0))
     # A fiber whose tendon is slack produces no force: it shortens at the maximum speed.
-    _, v, _, _, _ = m.evaluate(a, 0.1, 0.1 + 0.04)
+    v = m.evaluate(a, 0.1, 0.1 + 0.04).fiber_velocity
     assert v == pytest.approx(-(0.25 + 0.75 * a) * 8.0 * 0.1, rel=1e-9)
 
 
@@ -151,16 +151,23 @@ def _muscles():
     yield M.MuscleModel(M.MuscleParams(798.52, 0.134, 0.143, math.degrees(0.2094)))
 
 
-def _near_a_kink(m, a, lm, lmt, h):
-    """True where a finite difference over ±h would straddle a branch of the curves."""
-    def branch(x):
-        alpha = M.pennation_angle(x, m.thickness)
-        strain = (lmt - x * math.cos(alpha)) / m.ls - 1.0
-        f = M.tendon_force_length(strain, m.strain0) / math.cos(alpha) - M.passive_force_length(x / m.l0)
-        afl = a * M.active_force_length(x / m.l0)
-        return (strain <= 0, strain <= m.toe, x / m.l0 > 1, f <= 0, f <= afl,
-                f < M.FV_LINEAR_THRESHOLD * M.FV_FLEN * afl, alpha >= M.MAX_PENNATION)
-    return branch(lm - 2 * h) != branch(lm + 2 * h)
+def _branch(m, a, x, lmt):
+    """Which branches of the curves the state (a, lM = x, lMT) takes."""
+    alpha = M.pennation_angle(x, m.thickness)
+    strain = (lmt - x * math.cos(alpha)) / m.ls - 1.0
+    f = M.tendon_force_length(strain, m.strain0) / math.cos(alpha) - M.passive_force_length(x / m.l0)
+    afl = a * M.active_force_length(x / m.l0)
+    return (strain <= 0, strain <= m.toe, x / m.l0 > 1, f <= 0, f <= afl,
+            f < M.FV_LINEAR_THRESHOLD * M.FV_FLEN * afl, alpha >= M.MAX_PENNATION)
+
+
+def _near_a_kink(m, a, lm, lmt, h, wrt="lm"):
+    """True where a finite difference over ±h in ``wrt`` (lm, lmt or a) would straddle a branch."""
+    lo, hi = ([a, lm, lmt] for _ in range(2))
+    k = ("a", "lm", "lmt").index(wrt)
+    lo[k] -= 2 * h
+    hi[k] += 2 * h
+    return _branch(m, *lo) != _branch(m, *hi)
 
 
 @pytest.mark.parametrize("m", list(_muscles()), ids=["flexor", "extensor"])
@@ -171,7 +178,8 @@ def test_evaluate_agrees_with_the_named_curves(m):
         # from the shortest fiber allowed (pennation at its cap for the extensor) to 1.6 L0
         lm = m.l0 * rng.uniform(max(m.min_fiber_length / m.l0, 0.3), 1.6)
         lmt = lm + m.ls * rng.uniform(0.95, 1.06)
-        ft_n, v, alpha, lt, dv_dlm = m.evaluate(a, lm, lmt)
+        ev = m.evaluate(a, lm, lmt)
+        ft_n, v, alpha, lt = ev.tendon_force, ev.fiber_velocity, ev.pennation, ev.tendon_length
         alpha_ref = M.pennation_angle(lm, m.thickness)
         lt_ref = lmt - lm * math.cos(alpha_ref)
         ft_ref = M.tendon_force_length(lt_ref / m.ls - 1.0, m.strain0)
@@ -181,10 +189,15 @@ def test_evaluate_agrees_with_the_named_curves(m):
         assert (alpha, lt) == pytest.approx((alpha_ref, lt_ref), rel=1e-12, abs=1e-15)
         assert ft_n == pytest.approx(ft_ref * m.f0, rel=1e-12, abs=1e-12)
         assert v == pytest.approx(v_ref, rel=1e-12, abs=1e-15)
-        h = lm * 1e-7  # the fiber-velocity slope the implicit step uses, against a difference
-        fd = (m.evaluate(a, lm + h, lmt)[1] - m.evaluate(a, lm - h, lmt)[1]) / (2 * h)
-        if not _near_a_kink(m, a, lm, lmt, h):
-            assert dv_dlm == pytest.approx(fd, rel=1e-4, abs=1e-6 * m.vmax_ms / m.l0)
+        # the fiber-velocity slopes the stepping scheme uses, against central differences
+        for wrt, slope, h, scale in (("lm", ev.dv_dlm, lm * 1e-7, m.vmax_ms / m.l0),
+                                     ("lmt", ev.dv_dlmt, lmt * 1e-7, m.vmax_ms / m.l0),
+                                     ("a", ev.dv_da, 1e-7, m.vmax_ms)):
+            args = {"a": a, "lm": lm, "lmt": lmt}
+            up, down = dict(args, **{wrt: args[wrt] + h}), dict(args, **{wrt: args[wrt] - h})
+            fd = (m.evaluate(**up).fiber_velocity - m.evaluate(**down).fiber_velocity) / (2 * h)
+            if not _near_a_kink(m, a, lm, lmt, h, wrt):
+                assert slope == pytest.approx(fd, rel=1e-4, abs=1e-6 * scale), wrt
 
 
 @pytest.mark.parametrize("m", list(_muscles()), ids=["flexor", "extensor"])
@@ -193,8 +206,7 @@ def test_static_fiber_length_is_at_rest(m):
         for stretch in np.linspace(0.97, 1.3, 7):
             lmt = m.ls + stretch * m.l0
             lm = m.static_fiber_length(a, lmt)
-            _, v, _, _, _ = m.evaluate(a, lm, lmt)
-            assert abs(v) < 1e-9 * m.vmax_ms
+            assert abs(m.evaluate(a, lm, lmt).fiber_velocity) < 1e-9 * m.vmax_ms
             assert m.static_residual(a, lm, lmt) == pytest.approx(0.0, abs=1e-9)
 
 
@@ -219,8 +231,11 @@ def test_fiber_velocity_slope_with_pennation_at_its_cap():
         lm = frac * m.min_fiber_length  # below the cap's length α stays at acos(0.1)
         for stretch in (1.01, 1.02, 1.04):  # toe and linear tendon, away from slack
             lmt = lm * math.cos(M.MAX_PENNATION) + m.ls * stretch
-            *_, dv_dlm = m.evaluate(0.3, lm, lmt)
-            assert m.evaluate(0.3, lm, lmt)[2] == pytest.approx(M.MAX_PENNATION)
-            h = lm * 1e-7
-            fd = (m.evaluate(0.3, lm + h, lmt)[1] - m.evaluate(0.3, lm - h, lmt)[1]) / (2 * h)
-            assert dv_dlm == pytest.approx(fd, rel=1e-4)
+            ev = m.evaluate(0.3, lm, lmt)
+            assert ev.pennation == pytest.approx(M.MAX_PENNATION)
+            for wrt, slope, x in (("lm", ev.dv_dlm, lm), ("lmt", ev.dv_dlmt, lmt)):
+                h = x * 1e-7
+                args = {"a": 0.3, "lm": lm, "lmt": lmt}
+                up, down = dict(args, **{wrt: x + h}), dict(args, **{wrt: x - h})
+                fd = (m.evaluate(**up).fiber_velocity - m.evaluate(**down).fiber_velocity) / (2 * h)
+                assert slope == pytest.approx(fd, rel=1e-4), wrt

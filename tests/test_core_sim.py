@@ -129,6 +129,9 @@ def test_stretched_antagonist_at_minimum_activation_does_not_chatter(u_flexor):
     trial = run_trial(values, "constant", 1.0)
     force = trial.column("tendon_force.extensor")
     d = np.diff(force)
+    # once the arm rests at its limit the force is constant to rounding (1e-11 N steps of
+    # either sign); chatter flips steps of newtons
+    d = d[np.abs(d) > 1e-6]
     reversals = int(np.sum(np.sign(d[1:]) != np.sign(d[:-1])))
     assert reversals < 0.01 * len(d)
     assert trial.final_angle_deg > 120.0  # nothing holds the arm back from full flexion
