@@ -12,22 +12,27 @@ from dataclasses import dataclass, field
 from .params import ParamError, check_value
 
 # The less damped plant. The force–velocity damping of a muscle scales like 1/Vmax, so Vmax
-# 50 L0/s (5× arm26) cuts it fivefold; 1 kg in the hand adds inertia, lowering the damping ratio
-# further. Chosen as the mildest change (of Vmax 30–100, payload 0–2 kg) under which EPC swings
-# past the target and back at least twice without friction.
+# 30 L0/s (3× arm26) cuts it threefold; 0.5 kg in the hand adds inertia, lowering the damping
+# ratio further. Chosen with the converged stepping scheme (issue 10) as the mildest change of
+# Vmax 10–50 L0/s × payload 0–1 kg under which EPC without friction swings past the target and
+# back at least twice: 27.5 % overshoot, 2 sign changes (Vmax 25 + 1 kg and Vmax 50 + 0 kg
+# also do, with more overshoot). Under the old, numerically damped step the choice was Vmax 50
+# + 1 kg, which overshoots 64 % once the numerics converge.
 LESS_DAMPED: dict[str, float] = {
-    "flexor.max_contraction_velocity": 50.0,
-    "extensor.max_contraction_velocity": 50.0,
-    "payload_kg": 1.0,
+    "flexor.max_contraction_velocity": 30.0,
+    "extensor.max_contraction_velocity": 30.0,
+    "payload_kg": 0.5,
 }
 LESS_DAMPED_WHY = (
     "arm26's Thelen force-velocity damping makes EPC overdamped, so this preset uses the less damped plant: "
-    "Vmax 50 L0/s on both muscles (5x arm26, force-velocity damping ~1/Vmax) and 1 kg in the hand (more inertia)"
+    "Vmax 30 L0/s on both muscles (3x arm26, force-velocity damping ~1/Vmax) and 0.5 kg in the hand (more inertia)"
 )
 # FEPC's gains are not in the paper. The defaults (k_l = k_v = 1) settle fast on arm26 but on the
-# less damped plant swing as much as EPC (3 sign changes); doubling the velocity feedback damps
-# it (best of a 3×4 grid, k_l 0.25–1, k_v 0.5–4); the reproduction shows both.
-FEPC_LESS_DAMPED: dict[str, float] = {"fepc.k_v": 2.0}
+# less damped plant overshoot 67 % (5 sign changes), far more than EPC: the length feedback
+# drives the flexor harder the longer it is. Less length and more velocity feedback damp it:
+# k_l 0.5, k_v 4 settle into 2 % in 0.42 s with 1 % overshoot, the best settling time of a 4×6
+# grid (k_l 0–1, k_v 0–8, measured with `armlab sweep`); the reproduction shows both.
+FEPC_LESS_DAMPED: dict[str, float] = {"fepc.k_l": 0.5, "fepc.k_v": 4.0}
 
 
 @dataclass(frozen=True)
@@ -78,10 +83,10 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "fig11",
-            "Fig. 11: FEPC vs EPC on the less damped plant, FEPC velocity gain k_v 2",
+            "Fig. 11: FEPC vs EPC on the less damped plant, FEPC gains k_l 0.5, k_v 4",
             {**LESS_DAMPED, **FEPC_LESS_DAMPED},
-            LESS_DAMPED_WHY + "; the paper gives no FEPC gains and the defaults (k_l 1, k_v 1) swing as much as "
-            "EPC on this plant, so k_v 2 (best of a 3x4 grid)",
+            LESS_DAMPED_WHY + "; the paper gives no FEPC gains and the defaults (k_l 1, k_v 1) overshoot far more "
+            "than EPC on this plant, so k_l 0.5, k_v 4 (best settling time of a 4x6 grid)",
             controller="fepc",
         ),
         Preset(
