@@ -17,7 +17,7 @@ import mujoco
 from . import params as P
 from .controllers import CONTROLLERS, make_controller
 from .plant import default_model_path
-from .sim import ArmSim
+from .sim import CONTROL_PERIOD_S, ArmSim
 
 HOLD_DEG = 75.0  # pose both arms hold while timed: away from the joint limits
 
@@ -113,10 +113,17 @@ def measure(steps: int = 20000, rounds: int = 7, controllers: bool = True) -> di
     if sim.diverged:  # a stopped arm steps in no time: its figure would be meaningless
         raise RuntimeError(f"bench: the timed arm diverged ({sim.message})")
     out = {k: statistics.median(v) for k, v in samples.items()}
+    # one armlab step is one 1 ms control period (sim.substeps physics steps); the native
+    # model steps at its 1 ms timestep: per step and per simulated second are the same ratio
+    per_s = 1.0 / (CONTROL_PERIOD_S * 1e3)  # µs per step → ms per simulated second
     result = {
         "native_us": round(out["native_us"], 3),
         "armlab_us": round(out["armlab_us"], 3),
         "ratio": round(out["armlab_us"] / out["native_us"], 3),
+        "native_ms_per_sim_s": round(out["native_us"] * per_s, 3),
+        "armlab_ms_per_sim_s": round(out["armlab_us"] * per_s, 3),
+        "physics_dt_ms": sim.physics_dt * 1e3,
+        "substeps": sim.substeps,
         "steps_per_block": steps,
         "rounds": rounds,
     }
@@ -127,6 +134,7 @@ def measure(steps: int = 20000, rounds: int = 7, controllers: bool = True) -> di
         result["heaviest_controller"] = heaviest
         result["heaviest_loop_us"] = loop[heaviest]
         result["heaviest_ratio"] = round(loop[heaviest] / out["native_us"], 3)
+        result["loop_ms_per_sim_s"] = {k: round(v * per_s, 3) for k, v in loop.items()}
     return result
 
 
@@ -277,11 +285,17 @@ def run_bench(args) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"native MuJoCo <muscle> step : {result['native_us']:8.2f} us/step")
-    print(f"armlab step (2 Thelen + mj) : {result['armlab_us']:8.2f} us/step")
+    print(f"per 1 ms step and per simulated second; armlab: {result['substeps']} physics step(s) of "
+          f"{result['physics_dt_ms']:g} ms per 1 ms control period, native: its 1 ms timestep")
+    print(f"native MuJoCo <muscle> step : {result['native_us']:8.2f} us/step  "
+          f"{result['native_ms_per_sim_s']:7.2f} ms per simulated s")
+    print(f"armlab step (2 Thelen + mj) : {result['armlab_us']:8.2f} us/step  "
+          f"{result['armlab_ms_per_sim_s']:7.2f} ms per simulated s")
     print(f"ratio armlab/native         : {result['ratio']:8.2f}  (target <= 3)")
     for name, us in result.get("loop_us", {}).items():
-        print(f"full loop, {name:<17} : {us:8.2f} us/step  ({us / result['native_us']:.2f}x native)")
+        ms = result["loop_ms_per_sim_s"][name]
+        print(f"full loop, {name:<17} : {us:8.2f} us/step  {ms:7.2f} ms per simulated s"
+              f"  ({us / result['native_us']:.2f}x native)")
     if "lab" in result:
         from .lab.bench import format_lab_bench
 

@@ -79,8 +79,11 @@ def test_diverged_run_is_reported_not_raised(capsys, monkeypatch):
 def test_bench_json_keys(capsys):
     assert main(["bench", "--steps", "300", "--rounds", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert {"native_us", "armlab_us", "ratio"} <= set(out)
+    assert {"native_us", "armlab_us", "ratio", "armlab_ms_per_sim_s", "native_ms_per_sim_s"} <= set(out)
     assert out["ratio"] == pytest.approx(out["armlab_us"] / out["native_us"], rel=1e-2)
+    # one step is one 1 ms control period, so a simulated second is 1000 of them
+    assert out["armlab_ms_per_sim_s"] == pytest.approx(out["armlab_us"], rel=1e-3)
+    assert out["substeps"] == 1 and out["physics_dt_ms"] == pytest.approx(1.0)
 
 
 def test_bench_batch_reports_every_size_beside_the_native_floor(capsys):
