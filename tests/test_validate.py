@@ -1,0 +1,108 @@
+"""armlab against OpenSim 4.6 (``armlab validate``): geometry, the start state and one case.
+
+Skips without the ``[validate]`` extra (opensim), except under CI, where that is a failure:
+.ci/run installs ``.[test]``, which includes it.
+"""
+
+import contextlib
+import io
+import json
+import os
+
+import numpy as np
+import pytest
+
+from armlab import params as P
+from armlab.cli import main
+from armlab.plant import plant_values
+from armlab.validate import case_by_name, geometry_check, run_case
+
+# Issue 10, criterion 1: a run agrees with its dt -> 0 limit to 0.5 deg at every instant.
+# OpenSim's error-controlled integration (accuracy 1e-9) is that limit: tightening it to 1e-11
+# moves the angle by 2e-6 deg.
+ANGLE_DEG = 0.5
+# The tendon-force counterpart of 0.5 deg on this arm: the force error of a run follows its angle
+# error at about 1.5 N per degree (at 1 ms and at 0.05 ms alike), so 0.5 deg is ~0.75 N.
+FORCE_N = 1.0
+CASE, DURATION_S = "constant-0", 1.0  # the largest difference of this case falls in its first second
+
+
+def _need_opensim():
+    try:
+        import opensim  # noqa: F401
+    except ImportError as exc:
+        reason = f"opensim is not installed (pip install -e '.[validate]'): {exc}"
+        if os.environ.get("CI"):
+            pytest.fail(f"{reason} (required when CI is set)")
+        pytest.skip(reason)
+
+
+@pytest.fixture(scope="module")
+def case():
+    _need_opensim()
+    return run_case(case_by_name(CASE), DURATION_S)
+
+
+def test_geometry_matches_mujoco_at_every_angle():
+    _need_opensim()
+    # Both sides compute the same tangent-arc-tangent path in closed form (measured: 6e-17 m),
+    # so anything above rounding is a modelling difference; 1e-9 m is far above rounding and far
+    # below anything the dynamics could feel. The payload must not matter to the geometry.
+    for payload in (0.0, 1.0):
+        g = geometry_check(plant_values(P.resolve({"payload_kg": payload, "friction_loss": 0.0})))
+        assert len(g["rows"]) == 27 and g["rows"][-1]["angle_deg"] == 130
+        assert g["max_length_diff_m"] < 1e-9
+        assert g["max_moment_arm_diff_m"] < 1e-9
+        # not a vacuous match: the lengths change over the range and the moment arms are 2 cm
+        flexor = [r["length_m.flexor"] for r in g["rows"]]
+        assert flexor[0] - flexor[-1] > 0.04
+        assert all(abs(r["moment_arm_m.flexor"] - 0.02) < 1e-9 for r in g["rows"])
+
+
+def test_both_start_from_the_same_static_equilibrium(case):
+    # OpenSim's equilibrateMuscles against armlab's brentq solve (measured 1e-11 m, 1e-6 N);
+    # bounds at the solvers' tolerances, three orders below the dynamics differences
+    assert case["start"]["activation"] == {"flexor": 0.01, "extensor": 0.01}
+    assert case["start"]["fiber_length_diff_m"] < 1e-8
+    assert case["start"]["tendon_force_diff_N"] < 1e-3
+
+
+def test_armlab_at_a_fine_step_tracks_opensim(case):
+    fine, default = case["armlab_fine"], case["armlab"]
+    assert fine["dt_s"] < default["dt_s"]
+    assert not fine["diverged"]
+    assert fine["angle_range_deg"][1] > 30  # the arm moved: the comparison is not of two rests
+    assert fine["max_angle_diff_deg"] < ANGLE_DEG
+    assert max(fine["max_tendon_force_diff_N"].values()) < FORCE_N
+    # converging: the finer step is the closer one
+    assert fine["max_angle_diff_deg"] < default["max_angle_diff_deg"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 10 item 1: today's 1 ms stepping scheme is 4 deg from the "
+                   "dt -> 0 solution; remove this mark with the new scheme")
+def test_armlab_at_the_default_step_tracks_opensim(case):
+    default = case["armlab"]
+    assert default["dt_s"] == pytest.approx(1e-3)
+    assert default["max_angle_diff_deg"] < ANGLE_DEG
+    assert max(default["max_tendon_force_diff_N"].values()) < FORCE_N
+
+
+def test_cli_prints_one_json_document():
+    _need_opensim()
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = main(["validate", "--json", "--case", "epc-fig6", "--duration", "0.05", "--fine-dt", "0"])
+    assert rc == 0
+    doc = json.loads(out.getvalue())  # fails on any stray line around the document
+    assert doc["integrator"]["accuracy"] <= 1e-9
+    assert "frictionloss" in doc["note"]
+    (c,) = doc["cases"]
+    assert c["case"] == "epc-fig6" and "armlab_fine" not in c
+    # EPC's step (a*, a_ant) was replayed in OpenSim: a* balances 1 kg more than arm26 at 75 deg
+    assert c["excitation"]["extensor"] == pytest.approx(0.1) and c["excitation"]["flexor"] > 0.3
+    assert np.isfinite(c["armlab"]["max_angle_diff_deg"])
+
+
+def test_cli_refuses_an_unknown_case(capsys):
+    assert main(["validate", "--case", "nope"]) == 2
+    assert "unknown case 'nope'" in capsys.readouterr().err
