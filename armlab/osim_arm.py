@@ -27,9 +27,9 @@ import numpy as np
 from . import muscle as M
 from .plant import MUSCLES, ModelError, PlantIndex, apply_plant_params, load_model, muscle_params
 
-# Integrator of the reference solution: an error-controlled explicit Runge–Kutta (Merson, 4th
-# order, embedded 5th-order error estimate) at a relative accuracy far below any difference
-# worth reporting; the fiber ODE is stiff only at low activation, where it takes small steps.
+# Integrator of the reference solution: Simbody's error-controlled Runge–Kutta–Merson (explicit,
+# 4th order) at an accuracy far below any difference worth reporting (1e-11 moves the angle by
+# 2e-6 deg; CPodes at 1e-9 agrees to 1e-6 deg). It takes ~1000 steps per simulated second here.
 INTEGRATOR = "RungeKuttaMerson"
 ACCURACY = 1e-9
 
@@ -64,7 +64,6 @@ def arm_geometry(model: mujoco.MjModel, index: PlantIndex) -> ArmGeometry:
     """Read the arm at q = 0 from a compiled model with the plant parameters already applied."""
     data = mujoco.MjData(model)
     data.qpos[:] = 0.0
-    data.qpos[index.qpos] = 0.0
     mujoco.mj_forward(model, data)
     j = index.joint
     forearm = int(model.jnt_bodyid[j])
@@ -103,7 +102,8 @@ def arm_geometry(model: mujoco.MjModel, index: PlantIndex) -> ArmGeometry:
         origins.append(to_osim(data.site_xpos[origin]))
         insertions.append(to_osim(data.site_xpos[insertion] - anchor))
         side = to_osim(data.site_xpos[side_site] - anchor)
-        # MuJoCo's side sites sit just below the pulley: the wrap runs under it (OpenSim −y)
+        # MuJoCo's side sites sit just below the pulley: the wrap runs under it (OpenSim −y).
+        # (OpenSim's default quadrant "all" wraps these paths differently: up to 6 cm longer or shorter)
         sides.append("-y" if side[1] < 0 else "+y")
     return ArmGeometry(
         anchor=to_osim(anchor),
@@ -140,8 +140,8 @@ def _tendon_path(model: mujoco.MjModel, tendon: int, name: str):
 def build_osim_model(geometry: ArmGeometry, values: dict[str, float]):
     """(OpenSim model, not yet initialised; its (flexor, extensor) muscles; the elbow coordinate).
 
-    The handles are kept because ``Model.getMuscles()`` is a set built once, at its first call:
-    asked for before every muscle is added, it never learns of the later ones."""
+    The handles are returned because, before ``initSystem``, ``Model.getMuscles()`` lists only
+    the first muscle added (OpenSim 4.6)."""
     import opensim as osim
 
     model = osim.Model()
