@@ -235,6 +235,27 @@ class OsimArm:
             arms.append([m.computeMomentArm(state, coordinate) for m in muscles])
         return np.array(lengths), np.array(arms)
 
+    def gravity_and_inertia(self, angles_rad) -> tuple[np.ndarray, np.ndarray]:
+        """At rest at these angles: the joint torque (n,) N·m that holds the forearm against
+        gravity (inverse dynamics, muscles off) and the forearm's inertia about the pin (n,) kg·m²."""
+        import opensim as osim
+
+        model, muscles, coordinate = build_osim_model(self.geometry, self.values)
+        for m in muscles:
+            m.set_appliesForce(False)
+        state = model.initSystem()
+        solver = osim.InverseDynamicsSolver(model)
+        mass_matrix = osim.Matrix()
+        torque, inertia = [], []
+        for q in angles_rad:
+            coordinate.setValue(state, float(q))
+            coordinate.setSpeedValue(state, 0.0)
+            model.realizeVelocity(state)
+            torque.append(solver.solve(state, osim.Vector(1, 0.0)).get(0))
+            model.getMatterSubsystem().calcM(state, mass_matrix)
+            inertia.append(mass_matrix.get(0, 0))
+        return np.array(torque), np.array(inertia)
+
     def simulate(self, initial_rad: float, activation: tuple[float, float], excitation: tuple[float, float],
                  times: np.ndarray) -> OsimRun:
         """From rest at ``initial_rad`` with both fibers in static equilibrium at ``activation``,

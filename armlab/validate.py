@@ -72,31 +72,51 @@ def case_by_name(name: str) -> Case:
 
 # --- geometry ---------------------------------------------------------------------------------
 def geometry_check(values: dict[str, float], model_path=None, angles_deg=GEOMETRY_ANGLES_DEG) -> dict:
-    """Length (m) and moment arm (m) of each muscle at each angle, MuJoCo and OpenSim."""
+    """MuJoCo and OpenSim at each angle: length (m) and moment arm (m) of each muscle, and the
+    forearm's gravity torque (N·m) and inertia about the joint (kg·m², payload included)."""
     from .osim_arm import OsimArm
 
     model, index = load_model(model_path)
     apply_plant_params(model, index, values)
     data = mujoco.MjData(model)
+    full_m = np.zeros((model.nv, model.nv))
     q = np.radians(np.asarray(angles_deg, dtype=float))
-    mj_len, mj_arm = [], []
+    mj_len, mj_arm, mj_grav, mj_inertia = [], [], [], []
     for angle in q:
+        data.qpos[:] = 0.0
+        data.qvel[:] = 0.0
         data.qpos[index.qpos] = angle
         mujoco.mj_forward(model, data)
         mj_len.append([float(data.ten_length[t]) for t in index.tendons])
         mj_arm.append(list(moment_arms(data, index)))
-    os_len, os_arm = OsimArm(values, model_path).length_and_moment_arms(q)
+        mj_grav.append(float(data.qfrc_bias[index.dof]))  # at rest: gravity alone
+        mujoco.mj_fullM(model, data, full_m)
+        mj_inertia.append(float(full_m[index.dof, index.dof]))
+    arm = OsimArm(values, model_path)
+    os_len, os_arm = arm.length_and_moment_arms(q)
+    os_grav, os_inertia = arm.gravity_and_inertia(q)
     mj_len, mj_arm = np.array(mj_len), np.array(mj_arm)
-    rows = [{"angle_deg": float(a),
-             **{f"length_m.{m}": float(mj_len[i, k]) for k, m in enumerate(MUSCLES)},
-             **{f"length_diff_m.{m}": float(mj_len[i, k] - os_len[i, k]) for k, m in enumerate(MUSCLES)},
-             **{f"moment_arm_m.{m}": float(mj_arm[i, k]) for k, m in enumerate(MUSCLES)},
-             **{f"moment_arm_diff_m.{m}": float(mj_arm[i, k] - os_arm[i, k]) for k, m in enumerate(MUSCLES)}}
-            for i, a in enumerate(angles_deg)]
+    mj_grav, mj_inertia = np.array(mj_grav), np.array(mj_inertia)
+    rows = []
+    for i, a in enumerate(angles_deg):
+        row = {"angle_deg": float(a)}
+        for k, m in enumerate(MUSCLES):
+            row[f"length_m.{m}"] = float(mj_len[i, k])
+            row[f"length_diff_m.{m}"] = float(mj_len[i, k] - os_len[i, k])
+            row[f"moment_arm_m.{m}"] = float(mj_arm[i, k])
+            row[f"moment_arm_diff_m.{m}"] = float(mj_arm[i, k] - os_arm[i, k])
+        row["gravity_torque_Nm"] = float(mj_grav[i])
+        row["gravity_torque_diff_Nm"] = float(mj_grav[i] - os_grav[i])
+        row["inertia_diff_kgm2"] = float(mj_inertia[i] - os_inertia[i])
+        rows.append(row)
     return {
+        "payload_kg": values["payload_kg"],
+        "inertia_kgm2": float(mj_inertia[0]),
         "rows": rows,
         "max_length_diff_m": float(np.max(np.abs(mj_len - os_len))),
         "max_moment_arm_diff_m": float(np.max(np.abs(mj_arm - os_arm))),
+        "max_gravity_torque_diff_Nm": float(np.max(np.abs(mj_grav - os_grav))),
+        "max_inertia_diff_kgm2": float(np.max(np.abs(mj_inertia - os_inertia))),
     }
 
 
@@ -208,8 +228,8 @@ def validate(cases=CASES, duration_s: float = 3.0, model_path=None, fine_dt_s: f
         "integrator": {"method": osim_arm.INTEGRATOR, "accuracy": osim_arm.ACCURACY},
         "note": NO_FRICTION,
         "duration_s": duration_s,
-        # the figure presets carry the payload; geometry does not depend on it
-        "geometry": geometry_check(plant_values(P.resolve({"friction_loss": 0.0})), model_path),
+        # on a figure plant, whose 1 kg payload the gravity and inertia columns then include
+        "geometry": geometry_check(plant_values(case_by_name("epc-fig6").values()), model_path),
         "cases": [run_case(c, duration_s, model_path, fine_dt_s) for c in cases],
     }
 
@@ -222,19 +242,22 @@ def format_report(result: dict) -> str:
         f"{result['integrator']['method']}, accuracy {result['integrator']['accuracy']:g}",
         f"note: {result['note']}",
         "",
-        "geometry, MuJoCo minus OpenSim (m):",
-        f"{'angle':>6} {'len flexor':>11} {'len extensor':>12} {'dlen flexor':>12} {'dlen extensor':>13} "
-        f"{'r flexor':>9} {'r extensor':>10} {'dr flexor':>10} {'dr extensor':>11}",
+        f"geometry and body (payload {g['payload_kg']:g} kg, inertia about the joint "
+        f"{g['inertia_kgm2']:.6f} kg m^2): MuJoCo, and MuJoCo minus OpenSim (d), every 10 deg:",
+        f"{'angle':>5} {'len flex m':>10} {'len ext m':>10} {'dlen flex':>9} {'dlen ext':>9} "
+        f"{'r flex m':>8} {'r ext m':>8} {'dr flex':>8} {'dr ext':>8} {'grav N m':>8} {'dgrav':>8} {'dinertia':>8}",
     ]
     for row in g["rows"]:
         if row["angle_deg"] % 10 == 0 or row is g["rows"][-1]:
             lines.append(
-                f"{row['angle_deg']:6.0f} {row['length_m.flexor']:11.6f} {row['length_m.extensor']:12.6f} "
-                f"{row['length_diff_m.flexor']:12.1e} {row['length_diff_m.extensor']:13.1e} "
-                f"{row['moment_arm_m.flexor']:9.5f} {row['moment_arm_m.extensor']:10.5f} "
-                f"{row['moment_arm_diff_m.flexor']:10.1e} {row['moment_arm_diff_m.extensor']:11.1e}")
-    lines += [f"largest |difference| over {len(g['rows'])} angles: length {g['max_length_diff_m']:.2e} m, "
-              f"moment arm {g['max_moment_arm_diff_m']:.2e} m", "",
+                f"{row['angle_deg']:5.0f} {row['length_m.flexor']:10.6f} {row['length_m.extensor']:10.6f} "
+                f"{row['length_diff_m.flexor']:9.1e} {row['length_diff_m.extensor']:9.1e} "
+                f"{row['moment_arm_m.flexor']:8.5f} {row['moment_arm_m.extensor']:8.5f} "
+                f"{row['moment_arm_diff_m.flexor']:8.1e} {row['moment_arm_diff_m.extensor']:8.1e} "
+                f"{row['gravity_torque_Nm']:8.4f} {row['gravity_torque_diff_Nm']:8.1e} {row['inertia_diff_kgm2']:8.1e}")
+    lines += [f"largest |difference| over {len(g['rows'])} angles (every 5 deg): length {g['max_length_diff_m']:.1e} m, "
+              f"moment arm {g['max_moment_arm_diff_m']:.1e} m, gravity torque {g['max_gravity_torque_diff_Nm']:.1e} N m, "
+              f"inertia {g['max_inertia_diff_kgm2']:.1e} kg m^2", "",
               f"dynamics, {result['duration_s']:g} s per case, compared at armlab's 1 ms rows:"]
     head = (f"{'case':<17} {'run':<14} {'max dq deg':>10} {'max dF flex N':>13} {'max dF ext N':>12} "
             f"{'overshoot %':>11} {'final deg':>9}")

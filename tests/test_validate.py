@@ -43,20 +43,29 @@ def case():
     return run_case(case_by_name(CASE), DURATION_S)
 
 
-def test_geometry_matches_mujoco_at_every_angle():
+def test_geometry_and_body_match_mujoco_at_every_angle():
     _need_opensim()
-    # Both sides compute the same tangent-arc-tangent path in closed form (measured: 6e-17 m),
-    # so anything above rounding is a modelling difference; 1e-9 m is far above rounding and far
-    # below anything the dynamics could feel. The payload must not matter to the geometry.
+    # Both sides compute the same tangent-arc-tangent path, gravity torque and joint inertia in
+    # closed form (measured: 6e-17 m, 2e-15 N m, 6e-17 kg m^2), so anything above rounding is a
+    # modelling difference; 1e-9 is far above rounding and far below anything the dynamics feel.
+    inertia = {}
     for payload in (0.0, 1.0):
         g = geometry_check(plant_values(P.resolve({"payload_kg": payload, "friction_loss": 0.0})))
         assert len(g["rows"]) == 27 and g["rows"][-1]["angle_deg"] == 130
         assert g["max_length_diff_m"] < 1e-9
         assert g["max_moment_arm_diff_m"] < 1e-9
-        # not a vacuous match: the lengths change over the range and the moment arms are 2 cm
+        assert g["max_gravity_torque_diff_Nm"] < 1e-9
+        assert g["max_inertia_diff_kgm2"] < 1e-9
+        # not a vacuous match: the lengths change over the range, the moment arms are 2 cm, and
+        # gravity pulls hardest with the forearm horizontal
         flexor = [r["length_m.flexor"] for r in g["rows"]]
         assert flexor[0] - flexor[-1] > 0.04
         assert all(abs(r["moment_arm_m.flexor"] - 0.02) < 1e-9 for r in g["rows"])
+        torque = [r["gravity_torque_Nm"] for r in g["rows"]]
+        assert max(torque) == torque[18] > 0  # 90 deg
+        inertia[payload] = g["inertia_kgm2"]
+    # the 1 kg payload 33 cm from the joint is in OpenSim's body too (it matched above)
+    assert inertia[1.0] - inertia[0.0] > 0.1
 
 
 def test_both_start_from_the_same_static_equilibrium(case):
