@@ -33,6 +33,20 @@ from .plant import MUSCLES, ModelError, PlantIndex, apply_plant_params, load_mod
 INTEGRATOR = "RungeKuttaMerson"
 ACCURACY = 1e-9
 
+# Thelen2003Muscle properties set to the constants armlab.muscle uses — explicitly, not left to
+# OpenSim's defaults (the same numbers today), so both solve the same equations. The tendon's
+# toe constants (k_toe 3, F_toe 0.33) are fixed in OpenSim's code, not properties.
+THELEN_CONSTANTS = {
+    "KshapeActive": M.FL_SHAPE_GAMMA,
+    "KshapePassive": M.PE_SHAPE_KPE,
+    "FmaxMuscleStrain": M.PE_STRAIN_AT_F0,
+    "Af": M.FV_AF,
+    "Flen": M.FV_FLEN,
+    "fv_linear_extrap_threshold": M.FV_LINEAR_THRESHOLD,
+    "minimum_activation": M.MIN_ACTIVATION,
+    "maximum_pennation_angle": M.MAX_PENNATION,
+}
+
 # rows: OpenSim axes in MuJoCo coordinates
 MJ_TO_OSIM = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
@@ -176,14 +190,8 @@ def build_osim_model(geometry: ArmGeometry, values: dict[str, float]):
         mus.set_FmaxTendonStrain(p.tendon_strain_at_max_force)
         mus.set_activation_time_constant(p.tau_act_s)
         mus.set_deactivation_time_constant(p.tau_deact_s)
-        mus.set_FmaxMuscleStrain(M.PE_STRAIN_AT_F0)
-        mus.set_KshapeActive(M.FL_SHAPE_GAMMA)
-        mus.set_KshapePassive(M.PE_SHAPE_KPE)
-        mus.set_Af(M.FV_AF)
-        mus.set_Flen(M.FV_FLEN)
-        mus.set_fv_linear_extrap_threshold(M.FV_LINEAR_THRESHOLD)
-        mus.set_minimum_activation(M.MIN_ACTIVATION)
-        mus.set_maximum_pennation_angle(M.MAX_PENNATION)
+        for prop, value in THELEN_CONSTANTS.items():
+            getattr(mus, f"set_{prop}")(value)
         mus.addNewPathPoint(f"{name}_origin", ground, osim.Vec3(*geometry.origins[k]))
         mus.addNewPathPoint(f"{name}_insertion", forearm, osim.Vec3(*geometry.insertions[k]))
         mus.updGeometryPath().addPathWrap(pulley)
