@@ -151,20 +151,22 @@ def fine_trial(values: dict[str, float], controller: str, duration_s: float, mod
 
 
 def compare(trial: Trial, reference, target_deg: float | None) -> dict:
-    """Largest differences of an armlab trial from the OpenSim run sampled at its rows."""
+    """Largest differences of an armlab trial from the OpenSim run sampled at its rows (up to
+    armlab's last row, should it have diverged)."""
     t = trial.time
-    if len(t) != len(reference.time) or np.max(np.abs(t - reference.time)) > 1e-9:
+    n = min(len(t), len(reference.time))
+    if n == 0 or np.max(np.abs(t[:n] - reference.time[:n])) > 1e-9:
         raise ValueError("armlab and OpenSim were sampled at different times")
-    forces = np.column_stack([trial.column(f"tendon_force.{m}") for m in MUSCLES])
-    angle = trial.angle_deg
-    ref_angle = np.degrees(reference.angle)
-    lo, hi = trial.angle_deg.min(), trial.angle_deg.max()
+    forces = np.column_stack([trial.column(f"tendon_force.{m}") for m in MUSCLES])[:n]
+    angle = trial.angle_deg[:n]
+    ref_angle = np.degrees(reference.angle[:n])
+    lo, hi = angle.min(), angle.max()
     return {
         "max_angle_diff_deg": float(np.max(np.abs(angle - ref_angle))),
-        "max_tendon_force_diff_N": {m: float(np.max(np.abs(forces[:, k] - reference.tendon_force[:, k])))
+        "max_tendon_force_diff_N": {m: float(np.max(np.abs(forces[:, k] - reference.tendon_force[:n, k])))
                                     for k, m in enumerate(MUSCLES)},
         "final_angle_deg": float(angle[-1]),
-        "overshoot_pct": overshoot(t, angle, target_deg),
+        "overshoot_pct": overshoot(t[:n], angle, target_deg),
         "angle_range_deg": [float(lo), float(hi)],
         "diverged": trial.diverged,
     }
@@ -219,15 +221,17 @@ def _physics_dt(model_path) -> float:
 
 def validate(cases=CASES, duration_s: float = 3.0, model_path=None, fine_dt_s: float | None = FINE_DT_S) -> dict:
     """Everything ``armlab validate --json`` prints."""
-    from . import osim_arm
-
     import opensim
 
+    from . import osim_arm
+
+    lo, hi = load_model(model_path)[1].range_rad
     return {
         "opensim_version": opensim.__version__,
         "integrator": {"method": osim_arm.INTEGRATOR, "accuracy": osim_arm.ACCURACY},
         "note": NO_FRICTION,
         "duration_s": duration_s,
+        "joint_range_deg": [math.degrees(lo), math.degrees(hi)],  # MuJoCo's limits; OpenSim has none
         # on a figure plant, whose 1 kg payload the gravity and inertia columns then include
         "geometry": geometry_check(plant_values(case_by_name("epc-fig6").values()), model_path),
         "cases": [run_case(c, duration_s, model_path, fine_dt_s) for c in cases],
@@ -271,7 +275,8 @@ def format_report(result: dict) -> str:
         for key in ("armlab", "armlab_fine"):
             if key in c:
                 r = c[key]
-                flag = "  (reached MuJoCo's joint limit)" if r["angle_range_deg"][0] < 0 or r["angle_range_deg"][1] > 130 else ""
+                (lo, hi), limits = r["angle_range_deg"], result["joint_range_deg"]
+                flag = "  (reached MuJoCo's joint limit)" if lo < limits[0] or hi > limits[1] else ""
                 flag += "  DIVERGED" if r["diverged"] else ""
                 lines.append(
                     f"{'':<17} {'armlab ' + format(r['dt_s'] * 1e3, 'g') + ' ms':<14} {r['max_angle_diff_deg']:10.4f} "
