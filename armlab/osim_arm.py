@@ -225,7 +225,10 @@ class OsimArm:
     def __init__(self, values: dict[str, float], model_path=None):
         import opensim as osim
 
-        osim.Logger.setLevelString("warn")  # Manager.integrate logs a block of [info] per call
+        # Manager.integrate logs a block of [info] per call, and by default into ./opensim.log too
+        if osim.Logger.getLevelString().lower() in ("trace", "debug", "info"):
+            osim.Logger.setLevelString("warn")
+        osim.Logger.removeFileSink()
         mj_model, index = load_model(model_path)
         apply_plant_params(mj_model, index, values)
         self.geometry = arm_geometry(mj_model, index)

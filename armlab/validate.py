@@ -298,9 +298,11 @@ def cmd_validate(args) -> int:
         return _fail(f"--fine-dt must be 0 (off) or a step below 1 ms, got {args.fine_dt}")
     cases = tuple(case_by_name(n) for n in args.case) if args.case else CASES
     try:
-        import opensim  # noqa: F401
+        import opensim
     except ImportError as exc:
         return _fail(f"armlab validate needs OpenSim 4.6 (pip install 'armlab[validate]'): {exc}")
+    if args.json:  # OpenSim's console log writes to stdout, which must hold the JSON alone
+        opensim.Logger.setLevelString("error")
     result = validate(cases, args.duration, args.model, args.fine_dt or None)
     print(json.dumps(result) if args.json else format_report(result))
     return 0

@@ -4,10 +4,11 @@ Skips without the ``[validate]`` extra (opensim), except under CI, where that is
 .ci/run installs ``.[test]``, which includes it.
 """
 
-import contextlib
-import io
 import json
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +26,9 @@ ANGLE_DEG = 0.5
 # error at about 1.5 N per degree (at 1 ms and at 0.05 ms alike), so 0.5 deg is ~0.75 N.
 FORCE_N = 1.0
 CASE, DURATION_S = "constant-0", 1.0  # the largest difference of this case falls in its first second
+
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _need_opensim():
@@ -96,13 +100,13 @@ def test_armlab_at_the_default_step_tracks_opensim(case):
     assert max(default["max_tendon_force_diff_N"].values()) < FORCE_N
 
 
-def test_cli_prints_one_json_document():
+def test_cli_prints_one_json_document(capfd):
     _need_opensim()
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        rc = main(["validate", "--json", "--case", "epc-fig6", "--duration", "0.05", "--fine-dt", "0"])
+    # capfd, not redirect_stdout: OpenSim's log writes to file descriptor 1 from C++
+    rc = main(["validate", "--json", "--case", "epc-fig6", "--duration", "0.05", "--fine-dt", "0"])
+    out = capfd.readouterr().out
     assert rc == 0
-    doc = json.loads(out.getvalue())  # fails on any stray line around the document
+    doc = json.loads(out)  # fails on any stray line around the document
     assert doc["integrator"]["accuracy"] <= 1e-9
     assert "frictionloss" in doc["note"]
     (c,) = doc["cases"]
@@ -110,6 +114,19 @@ def test_cli_prints_one_json_document():
     # EPC's step (a*, a_ant) was replayed in OpenSim: a* balances 1 kg more than arm26 at 75 deg
     assert c["excitation"]["extensor"] == pytest.approx(0.1) and c["excitation"]["flexor"] > 0.3
     assert np.isfinite(c["armlab"]["max_angle_diff_deg"])
+
+
+def test_cli_report_is_not_buried_in_opensim_log(tmp_path):
+    _need_opensim()
+    # a fresh process: OpenSim's log level and file sink are global, and other tests change them
+    run = subprocess.run([sys.executable, "-m", "armlab.cli", "validate", "--case", "constant-0",
+                          "--duration", "0.05", "--fine-dt", "0"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert run.returncode == 0, run.stderr
+    assert "[info]" not in run.stdout  # at OpenSim's default level the Manager logs a block per integrate()
+    assert "constant-0" in run.stdout and "largest |difference|" in run.stdout
+    assert list(tmp_path.iterdir()) == []  # no opensim.log left in the working directory
 
 
 def test_cli_refuses_an_unknown_case(capsys):
