@@ -14,19 +14,16 @@ OpenSim does not enforce the joint range either; a case that reaches MuJoCo's li
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from . import params as P
 from .metrics import step_info
-from .plant import MUSCLES, apply_plant_params, default_model_path, load_model, moment_arms, plant_values
+from .plant import MUSCLES, apply_plant_params, load_model, moment_arms, plant_values
 from .presets import preset_values
 from .trial import Trial, run_trial
 
@@ -57,7 +54,7 @@ CASES: tuple[Case, ...] = (
     Case("constant-fig6-30", "constant", "fig6 plant, constant (0.35, 0.1) from 30 deg", "fig6",
          {"initial_deg": 30.0, "constant.flexor": 0.35}),
     Case("epc-arm26", "epc", "arm26, EPC 0 -> 75 deg", None, {"target_deg": 75.0}),
-    Case("epc-fig6", "epc", "fig6 plant (Vmax 50 L0/s, 1 kg payload), EPC 0 -> 75 deg", "fig6"),
+    Case("epc-fig6", "epc", "fig6 plant (the less damped plant, no friction), EPC 0 -> 75 deg", "fig6"),
     Case("epc-fig6-45", "epc", "fig6 plant, EPC 0 -> 45 deg, a_ant 0.2", "fig6",
          {"target_deg": 45.0, "antagonist_activation": 0.2}),
 )
@@ -133,21 +130,8 @@ def constant_excitation(trial: Trial) -> tuple[float, float]:
 
 
 def fine_trial(values: dict[str, float], controller: str, duration_s: float, model_path, dt_s: float) -> Trial:
-    """The same trial at physics step ``dt_s``, recorded every 1 ms like the default one.
-
-    With ``run_trial(physics_dt=)`` where armlab has it; otherwise on a copy of the MJCF with a
-    smaller timestep, where the controller runs at that rate too — the same thing for the
-    constant-output controllers compared here."""
-    if "physics_dt" in inspect.signature(run_trial).parameters:
-        return run_trial(values, controller, duration_s, model_path, physics_dt=dt_s)
-    model, _ = load_model(model_path)
-    every = int(round(model.opt.timestep / dt_s))
-    spec = mujoco.MjSpec.from_file(str(model_path or default_model_path()))
-    spec.option.timestep = model.opt.timestep / every
-    with tempfile.TemporaryDirectory() as tmp:
-        fine = Path(tmp) / "elbow_fine.xml"
-        fine.write_text(spec.to_xml())
-        return run_trial(values, controller, duration_s, fine, record_every=every)
+    """The same trial at physics step ``dt_s``, the controller still at 1 kHz, rows 1 ms apart."""
+    return run_trial(values, controller, duration_s, model_path, physics_dt=dt_s)
 
 
 def compare(trial: Trial, reference, target_deg: float | None) -> dict:
@@ -232,7 +216,7 @@ def validate(cases=CASES, duration_s: float = 3.0, model_path=None, fine_dt_s: f
         "note": NO_FRICTION,
         "duration_s": duration_s,
         "joint_range_deg": [math.degrees(lo), math.degrees(hi)],  # MuJoCo's limits; OpenSim has none
-        # on a figure plant, whose 1 kg payload the gravity and inertia columns then include
+        # on a figure plant, whose payload the gravity and inertia columns then include
         "geometry": geometry_check(plant_values(case_by_name("epc-fig6").values()), model_path),
         "cases": [run_case(c, duration_s, model_path, fine_dt_s) for c in cases],
     }

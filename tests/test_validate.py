@@ -68,7 +68,7 @@ def test_geometry_and_body_match_mujoco_at_every_angle():
         torque = [r["gravity_torque_Nm"] for r in g["rows"]]
         assert max(torque) == torque[18] > 0  # 90 deg
         inertia[payload] = g["inertia_kgm2"]
-    # the 1 kg payload 33 cm from the joint is in OpenSim's body too (it matched above)
+    # the figure plant's payload 33 cm from the joint is in OpenSim's body too (it matched above)
     assert inertia[1.0] - inertia[0.0] > 0.1
 
 
@@ -91,8 +91,6 @@ def test_armlab_at_a_fine_step_tracks_opensim(case):
     assert fine["max_angle_diff_deg"] < default["max_angle_diff_deg"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10 item 1: today's 1 ms stepping scheme is 4 deg from the "
-                   "dt -> 0 solution; remove this mark with the new scheme")
 def test_armlab_at_the_default_step_tracks_opensim(case):
     default = case["armlab"]
     assert default["dt_s"] == pytest.approx(1e-3)
@@ -111,7 +109,7 @@ def test_cli_prints_one_json_document(capfd):
     assert "frictionloss" in doc["note"]
     (c,) = doc["cases"]
     assert c["case"] == "epc-fig6" and "armlab_fine" not in c
-    # EPC's step (a*, a_ant) was replayed in OpenSim: a* balances 1 kg more than arm26 at 75 deg
+    # EPC's step (a*, a_ant) was replayed in OpenSim: a* balances the payload on top of arm26 at 75 deg
     assert c["excitation"]["extensor"] == pytest.approx(0.1) and c["excitation"]["flexor"] > 0.3
     assert np.isfinite(c["armlab"]["max_angle_diff_deg"])
 
