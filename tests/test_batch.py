@@ -31,12 +31,15 @@ def _varied_values():
     return out
 
 
-def test_batched_and_single_steps_agree_in_every_state():
+@pytest.mark.parametrize("physics_dt", [None, 2.5e-4])  # the model's 1 ms step; 4 sub-steps per 1 ms
+def test_batched_and_single_steps_agree_in_every_state(physics_dt):
+    """One stepping scheme (armlab.stepping) on arrays and on floats: the same numbers."""
     values = _varied_values()
     u = np.array([[0.25, 0.1], [0.3, 0.2], [0.5, 0.1], [0.2, 0.15]])
-    batch = BatchSim(values)
+    batch = BatchSim(values, physics_dt=physics_dt)
     batch.reset([v["initial_deg"] for v in values], u)
-    singles = [ArmSim(v) for v in values]
+    singles = [ArmSim(v, physics_dt=physics_dt) for v in values]
+    assert batch.substeps == singles[0].substeps == (1 if physics_dt is None else 4)
     for s, v, ui in zip(singles, values, u):
         s.reset(v["initial_deg"], tuple(ui))
     for k in range(1500):
@@ -52,6 +55,9 @@ def test_batched_and_single_steps_agree_in_every_state():
         snap = s.snapshot()
         assert batch.eval[0][i] == pytest.approx(snap.tendon_force, abs=1e-7)
         assert batch.eval[1][i] == pytest.approx(snap.fiber_velocity, abs=1e-9)
+        for field, scalar in zip(batch.eval._fields, zip(s._eval_f, s._eval_e)):  # the slopes too
+            assert getattr(batch.eval, field)[i] == pytest.approx(scalar, rel=1e-7, abs=1e-9), field
+    assert batch.time == pytest.approx(singles[0].time, abs=1e-12)
 
 
 ALL_CONTROLLERS = ["constant", "epc", "fepc", "epc-gsc", "fepc-gsc", "fepc-freeze-gsc", "fepc-then-gsc"]
