@@ -6,7 +6,6 @@ hits both alike; the figure is the median over blocks of microseconds per simula
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import statistics
@@ -258,24 +257,32 @@ def format_batch(result: dict) -> str:
 
 
 def run_bench(args) -> int:
+    from .cli import emit_json
+
     if getattr(args, "clients", None):  # the lab under load: N stand-in browser tabs
         from .lab.load import format_load, run_load
 
-        result = run_load(args.mode, args.clients, args.seconds)
-        print(json.dumps(result) if args.json else format_load(result))
+        result = run_load(args.mode, args.clients, args.seconds or 20.0)
+        if args.json:
+            emit_json(args, result)
+        else:
+            print(format_load(result))
         return 0
     if getattr(args, "batch", None) is not None:
         # a batch block holds 5x --steps arm-steps: 100 000 by default, ~390 steps of 256 arms
         result = measure_batch(args.batch or [1, 16, 256], arm_steps=5 * args.steps, rounds=args.rounds)
-        print(json.dumps(result) if args.json else format_batch(result))
+        if args.json:
+            emit_json(args, result)
+        else:
+            print(format_batch(result))
         return 0
     result = measure(steps=args.steps, rounds=args.rounds)
     if getattr(args, "lab", False):
         from .lab.bench import lab_bench
 
-        result["lab"] = lab_bench()
+        result["lab"] = lab_bench(seconds=args.seconds or 3.0)
     if args.json:
-        print(json.dumps(result))
+        emit_json(args, result)
         return 0
     print(f"native MuJoCo <muscle> step : {result['native_us']:8.2f} us/step")
     print(f"armlab step (2 Thelen + mj) : {result['armlab_us']:8.2f} us/step")

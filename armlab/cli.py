@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -18,6 +19,24 @@ EXIT_USAGE = 2
 def _fail(message: str) -> int:
     print(f"armlab: {message}", file=sys.stderr)
     return EXIT_USAGE
+
+
+def emit_json(args, doc) -> None:
+    """The one JSON document a ``--json`` command prints: to the real stdout, which ``main``
+    keeps for it while everything else the command prints goes to stderr."""
+    print(json.dumps(doc), file=getattr(args, "json_stdout", None) or sys.stdout, flush=True)
+
+
+@contextlib.contextmanager
+def _stdout_for_json_only(args):
+    """With ``--json``, stdout carries only the document: prints, banners and logs of the command
+    (and of anything it calls) go to stderr, so ``armlab ... --json | jq .`` always parses."""
+    if not getattr(args, "json", False):
+        yield
+        return
+    args.json_stdout = sys.stdout
+    with contextlib.redirect_stdout(sys.stderr):
+        yield
 
 
 def _add_values_args(p: argparse.ArgumentParser) -> None:
@@ -72,7 +91,7 @@ def cmd_run(args) -> int:
     summary = run_summary(trial)
     summary["wall_time_s"] = round(wall, 4)
     if args.json:
-        print(json.dumps(summary))
+        emit_json(args, summary)
     else:
         for k, v in summary.items():
             if k != "parameters":
@@ -141,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="load the browser lab with N websocket tabs (see python -m armlab.lab.load)")
     bench.add_argument("--mode", choices=("shared", "sandbox"), default="shared",
                        help="with --clients: one shared arm, or a session per tab")
-    bench.add_argument("--seconds", type=float, default=20.0, help="with --clients: measured wall seconds")
+    bench.add_argument("--seconds", type=float, default=None,
+                       help="measured wall seconds: with --clients in all (default 20), with --lab per speed (default 3)")
     bench.set_defaults(func=cmd_bench)
 
     for register in _extensions():
@@ -163,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "every", 1) < 1:
         return _fail("--every must be at least 1")
     try:
-        return args.func(args)
+        with _stdout_for_json_only(args):
+            return args.func(args)
     except (P.ParamError, ModelError) as exc:
         return _fail(str(exc))
     except OSError as exc:  # an output path that cannot be written

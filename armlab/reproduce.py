@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,7 @@ import numpy as np
 from . import params as P
 from .metrics import settling_time, trial_metrics as info
 from .presets import PRESETS, preset_values
+from .progress import add_progress_flag, progress_bar
 from .solution_space import force_sheet, write_sheet_csv
 from .trial import Trial, run_trial
 
@@ -34,6 +36,7 @@ UNSTABLE_P2P_DEG = 0.5  # peak-to-peak over the tail that counts as not settled
 SHEET_FORCE_N = 120.0  # paper Fig. 5b
 # simulated seconds per claim: long enough for the slow small-band integrator (C3, C4, C7) and
 # for "unstable over long runs" (C5)
+N_CLAIMS = 8  # C1–C8, as Reproduction.claims yields them
 DURATION_S = {"C1": 10.0, "C2": 15.0, "C3": 30.0, "C4": 30.0, "C5": 30.0, "C6": 10.0, "C7": 30.0}
 
 
@@ -366,24 +369,29 @@ def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: fl
     return path
 
 
-def reproduce(out: str | Path = "reproduction", quick: bool = False, figures: bool = True) -> list[Row]:
-    """Run every claim, write report.md, a PNG and a CSV per claim into ``out``; return the rows."""
+def reproduce(out: str | Path = "reproduction", quick: bool = False, figures: bool = True,
+              progress: bool | None = None) -> list[Row]:
+    """Run every claim, write report.md, a PNG and a CSV per claim into ``out``; return the rows.
+
+    ``progress``: a bar over the claims on stderr (None: when it is a terminal)."""
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rep = Reproduction(quick=quick)
     rows: list[Row] = []
     pngs: dict[str, str] = {}
-    for claim, title, claim_rows, panels in rep.claims():
-        rows += claim_rows
-        if claim == "C8":
-            write_sheet_csv(out / f"{claim}.csv", panels)
-        else:
-            write_traces(out / f"{claim}.csv", panels)
-        if figures:
-            from .figures import plot_claim
+    with progress_bar(N_CLAIMS, "reproduce", progress, unit="claims") as advance:
+        for claim, title, claim_rows, panels in rep.claims():
+            rows += claim_rows
+            if claim == "C8":
+                write_sheet_csv(out / f"{claim}.csv", panels)
+            else:
+                write_traces(out / f"{claim}.csv", panels)
+            if figures:
+                from .figures import plot_claim
 
-            pngs[claim] = plot_claim(out / f"{claim}.png", claim, title, panels).name
+                pngs[claim] = plot_claim(out / f"{claim}.png", claim, title, panels).name
+            advance(1)
     write_report(out, rows, pngs, time.perf_counter() - t0, quick, rep.scale)
     return rows
 
@@ -391,9 +399,9 @@ def reproduce(out: str | Path = "reproduction", quick: bool = False, figures: bo
 def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     try:
-        rows = reproduce(args.out, quick=args.quick, figures=not args.no_figures)
+        rows = reproduce(args.out, quick=args.quick, figures=not args.no_figures, progress=args.progress)
     except ImportError as exc:
-        print(f"armlab: figures need matplotlib (pip install 'armlab[report]'): {exc}")
+        print(f"armlab: figures need matplotlib (pip install 'armlab[report]'): {exc}", file=sys.stderr)
         return 2
     for r in rows:
         print(f"{r.claim}  {r.preset:<40} {r.verdict}")
@@ -406,4 +414,5 @@ def register_cli(subparsers) -> None:
     sub.add_argument("--out", default="reproduction", help="output directory (default ./reproduction)")
     sub.add_argument("--quick", action="store_true", help="durations cut to a fifth (for tests)")
     sub.add_argument("--no-figures", action="store_true", help="skip the PNGs (no matplotlib needed)")
+    add_progress_flag(sub)
     sub.set_defaults(func=cmd_reproduce)

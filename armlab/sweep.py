@@ -15,21 +15,28 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+import threading
+from concurrent.futures import FIRST_COMPLETED, Executor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-import multiprocessing
 
 import numpy as np
 
 from . import params as P
+from .lifeline import process_pool, terminate_workers
 from .metrics import KEYS
+from .progress import add_progress_flag, progress_bar
 
 METRIC_COLUMNS = list(KEYS) + ["diverged"]
 MAX_CHUNK = 256  # arms per batch: past this the vectorised math gains nothing
 MAX_RETRIES = 3
 KILL_ONCE_ENV = "ARMLAB_SWEEP_KILL_ONCE"  # fault injection for tests: a marker file path
+POLL_S = 0.2  # how often a running sweep looks at its cancel flag
+
+
+class SweepCancelled(Exception):
+    """A sweep stopped on request (its ``cancel`` event, or raised by its row callback)."""
 
 
 @dataclass(frozen=True)
@@ -77,36 +84,6 @@ def run_chunk(controller: str, duration_s: float, base: dict[str, float], names:
     return [list(p) + [m.get(k) for k in METRIC_COLUMNS] for p, m in zip(points, metrics)]
 
 
-class Progress:
-    """One self-overwriting line on stderr: done/total, rate, time left."""
-
-    def __init__(self, total: int, already: int = 0, stream=sys.stderr):
-        self.total, self.done, self.start_done = total, already, already
-        self.t0 = time.perf_counter()
-        self.stream = stream
-
-    def advance(self, n: int) -> None:
-        self.done += n
-        elapsed = time.perf_counter() - self.t0
-        rate = (self.done - self.start_done) / elapsed if elapsed > 0 else 0.0
-        left = (self.total - self.done) / rate if rate > 0 else math.inf
-        width = 30
-        filled = int(width * self.done / max(1, self.total))
-        eta = f"{left:5.0f} s left" if math.isfinite(left) else "   ? s left"
-        self.stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} trials"
-                          f"  {rate:6.1f}/s  {eta}")
-        self.stream.flush()
-
-    def close(self) -> None:
-        self.stream.write("\n")
-        self.stream.flush()
-
-
-def _local_executor(workers: int) -> Executor:
-    # spawn, not fork: the lab calls this from a process that runs threads
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-
-
 def _lost_worker(exc: BaseException) -> bool:
     """Whether a chunk failed because its worker went away (retry), not because it raised."""
     if isinstance(exc, (BrokenProcessPool, OSError, EOFError)):
@@ -124,9 +101,15 @@ def _shutdown(executor: Executor, wait: bool) -> None:
 
 def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duration_s: float,
               out: Path, workers: int = 0, dask_address: str | None = None, resume: bool = False,
-              model_path: str | None = None, chunk: int = 0, progress: bool = True,
-              on_rows=None) -> dict:
-    """Run every grid point not already in ``out`` (with ``resume``); returns a summary."""
+              model_path: str | None = None, chunk: int = 0, progress: bool | None = None,
+              on_rows=None, cancel: threading.Event | None = None) -> dict:
+    """Run every grid point not already in ``out`` (with ``resume``); returns a summary.
+
+    ``progress``: None draws a bar when stderr is a terminal, True always, False never.
+    ``cancel`` set (checked every POLL_S), Ctrl-C, or an exception raised by ``on_rows`` ends
+    the sweep and kills the local workers at once instead of waiting for their chunks; the
+    first raises :class:`SweepCancelled`.
+    """
     names = [a.name for a in axes]
     header = names + METRIC_COLUMNS
     points = grid_points(axes)
@@ -149,7 +132,6 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
     workers = workers or os.cpu_count() or 1
     size = chunk or max(1, min(MAX_CHUNK, math.ceil(len(todo) / (workers * 4)) if todo else 1))
     chunks = [todo[i:i + size] for i in range(0, len(todo), size)]
-    bar = Progress(len(points), len(points) - len(todo)) if progress else None
     fresh = not (resume and out.exists())
     fh = open(out, "w" if fresh else "a", newline="")
     writer = csv.writer(fh)
@@ -164,47 +146,54 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
         make_executor = client.get_executor
     else:
         def make_executor():
-            return _local_executor(workers)
+            return process_pool(workers)
     t0 = time.perf_counter()
     retries = {i: 0 for i in range(len(chunks))}
     pending = set(range(len(chunks)))
     executor = make_executor()
     try:
-        while pending:
-            futures = {executor.submit(run_chunk, controller, duration_s, base, names, chunks[i],
-                                       model_path): i for i in sorted(pending)}
-            broken = False
-            for fut in as_completed(futures):
-                i = futures[fut]
-                try:
-                    rows = fut.result()
-                except BrokenProcessPool:
-                    broken = True
-                    continue
-                except Exception as exc:
-                    if not _lost_worker(exc):  # the chunk itself failed: again would fail again
-                        raise
-                    retries[i] += 1
-                    if retries[i] > MAX_RETRIES:
-                        raise RuntimeError(f"chunk {i} lost its worker {retries[i]} times: {exc}") from exc
-                    continue
-                writer.writerows(rows)
-                fh.flush()
-                pending.discard(i)
-                if on_rows:
-                    on_rows(rows)
-                if bar:
-                    bar.advance(len(rows))
-            if broken:  # a local worker died: its pool is gone; the lost chunks run again
-                for i in pending:
-                    retries[i] += 1
-                    if retries[i] > MAX_RETRIES:
-                        raise RuntimeError(f"chunk {i} lost its worker {retries[i]} times")
-                _shutdown(executor, wait=False)
-                executor = make_executor()
+        with progress_bar(len(points), "sweep", progress, done=len(points) - len(todo)) as advance:
+            while pending:
+                futures = {executor.submit(run_chunk, controller, duration_s, base, names, chunks[i],
+                                           model_path): i for i in sorted(pending)}
+                broken = False
+                waiting = set(futures)
+                while waiting:
+                    finished, waiting = wait(waiting, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                    if cancel is not None and cancel.is_set():
+                        raise SweepCancelled
+                    for fut in finished:
+                        i = futures[fut]
+                        try:
+                            rows = fut.result()
+                        except BrokenProcessPool:
+                            broken = True
+                            continue
+                        except Exception as exc:
+                            if not _lost_worker(exc):  # the chunk itself failed: again would fail again
+                                raise
+                            retries[i] += 1
+                            if retries[i] > MAX_RETRIES:
+                                raise RuntimeError(f"chunk {i} lost its worker {retries[i]} times: {exc}") from exc
+                            continue
+                        writer.writerows(rows)
+                        fh.flush()
+                        pending.discard(i)
+                        if on_rows:
+                            on_rows(rows)
+                        advance(len(rows))
+                if broken:  # a local worker died: its pool is gone; the lost chunks run again
+                    for i in pending:
+                        retries[i] += 1
+                        if retries[i] > MAX_RETRIES:
+                            raise RuntimeError(f"chunk {i} lost its worker {retries[i]} times")
+                    _shutdown(executor, wait=False)
+                    executor = make_executor()
+    except BaseException:
+        if client is None:  # don't let a cancelled or interrupted sweep wait for running chunks
+            terminate_workers(executor)
+        raise
     finally:
-        if bar:
-            bar.close()
         _shutdown(executor, wait=True)
         fh.close()
         if client is not None:
@@ -290,7 +279,8 @@ def cmd_sweep(args) -> int:
         raise P.ParamError(f"--out {out}: folder {out.parent} does not exist")
     try:
         summary = run_sweep(args.controller, axes, base, args.duration, out, workers=args.workers,
-                            dask_address=args.dask, resume=args.resume, model_path=args.model)
+                            dask_address=args.dask, resume=args.resume, model_path=args.model,
+                            progress=args.progress)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the rows finished so far are in {out}; rerun with --resume", file=sys.stderr)
         return 130
@@ -315,4 +305,5 @@ def register_cli(sub) -> None:
     p.add_argument("--dask", metavar="ADDRESS", help="run chunks on this Dask scheduler instead")
     p.add_argument("--resume", action="store_true", help="run only the points missing from --out")
     p.add_argument("--plot", metavar="METRIC", help=f"heat map / curve PNG of one of: {', '.join(METRIC_COLUMNS)}")
+    add_progress_flag(p)
     p.set_defaults(func=cmd_sweep)

@@ -64,7 +64,8 @@ def test_figure_and_traces_per_claim(out):
 
 
 def test_cli_registers_reproduce(tmp_path, capsys):
-    assert main(["reproduce", "--quick", "--no-figures", "--out", str(tmp_path)]) == 0
-    printed = capsys.readouterr().out
+    assert main(["reproduce", "--quick", "--no-figures", "--out", str(tmp_path), "--progress"]) == 0
+    printed, err = capsys.readouterr()
     assert all(c in printed for c in CLAIMS)
+    assert f"reproduce: {len(CLAIMS)}/{len(CLAIMS)} claims" in err  # --progress draws off a terminal too
     assert (tmp_path / "report.md").exists() and not (tmp_path / "C1.png").exists()

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import ctypes
 import gc
+import sys
 import threading
 import time
 import warnings
 from pathlib import Path
 
+import rich
 import viser
 
 from ..plant import load_model
@@ -38,6 +40,10 @@ STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 MODES = ("shared", "sandbox")
 # A tab that closes while the pump draws its page: the last messages go nowhere, as intended.
 warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection")
+# viser reports (its banner box, "Server stopped") on rich's global console, stdout by default;
+# stdout carries a command's result (one JSON document with --json), so its chatter goes to
+# stderr with the other logs. armlab prints its own one-line banner.
+rich.get_console().stderr = True
 MAX_SESSIONS = 40
 
 
@@ -191,7 +197,7 @@ class LabApp:
                                  camera=self.server.initial_camera, plot_points=SANDBOX_PLOT_POINTS)
             loop.start(self.group)
         except Exception as exc:  # one tab's failed build must not take the server down
-            print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}")
+            print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         with self._lock:
             self._building.discard(cid)
             left = cid in self._gone or self._stop.is_set()
@@ -232,7 +238,7 @@ class LabApp:
                         session.draw_text()
                 except Exception as exc:  # a drawing problem (or a tab just gone) must not stop the lab
                     if not session.closed:
-                        print(f"armlab lab: redraw failed: {type(exc).__name__}: {exc}")
+                        print(f"armlab lab: redraw failed: {type(exc).__name__}: {exc}", file=sys.stderr)
             n += 1
             next_t += period
             delay = next_t - time.perf_counter()

@@ -8,6 +8,7 @@ what happened from the loop's status (see :meth:`LabControls.sync`).
 from __future__ import annotations
 
 import math
+import sys
 import threading
 from pathlib import Path
 
@@ -309,7 +310,7 @@ def _send_download(client, filename: str, content: bytes) -> None:
     try:
         client.send_file_download(filename, content, save_immediately=True)
     except Exception as exc:  # the tab closed mid-download: nobody to send it to
-        print(f"armlab lab: download {filename} not sent: {type(exc).__name__}: {exc}")
+        print(f"armlab lab: download {filename} not sent: {type(exc).__name__}: {exc}", file=sys.stderr)
 
 
 def audience(target) -> list:

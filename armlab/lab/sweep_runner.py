@@ -14,13 +14,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .. import params as P
-from ..sweep import METRIC_COLUMNS, Axis, run_sweep
+from ..sweep import METRIC_COLUMNS, Axis, SweepCancelled, run_sweep
 
 MAX_TRIALS = 200
-
-
-class SweepCancelled(Exception):
-    """Raised from the row callback to stop a running sweep."""
 
 
 @dataclass
@@ -89,14 +85,13 @@ class BackgroundSweep:
         def on_rows(rows):
             with self._lock:
                 self._state.rows.extend(rows)
-            if self._cancel.is_set():
-                raise SweepCancelled
 
         error = ""
         wall = 0.0
         try:
             summary = run_sweep(controller, axes, base, duration_s, out, workers=1, progress=False,
-                                chunk=max(1, self._state.total // 20), on_rows=on_rows)
+                                chunk=max(1, self._state.total // 20), on_rows=on_rows,
+                                cancel=self._cancel)
             wall = summary["wall_s"]
         except SweepCancelled:
             error = "cancelled"
