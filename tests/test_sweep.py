@@ -8,7 +8,7 @@ import pytest
 from armlab import params as P
 from armlab.cli import main
 from armlab.metrics import trial_metrics
-from armlab.sweep import KILL_ONCE_ENV, METRIC_COLUMNS, Axis, parse_grid, run_sweep
+from armlab.sweep import KILL_ONCE_ENV, METRIC_COLUMNS, RESULT_COLUMNS, Axis, parse_grid, run_sweep
 from armlab.trial import run_trial
 
 DURATION = 1.0
@@ -54,7 +54,7 @@ def test_rows_match_single_trials_and_resume_runs_only_what_is_missing(tmp_path,
     first = run_sweep("fepc", AXES, base, DURATION, out, workers=2, progress=False)
     assert first["ran"] == 6
     header, rows = _rows(out)
-    assert header == ["fepc.k_l", "target_deg"] + METRIC_COLUMNS
+    assert header == ["fepc.k_l", "target_deg"] + RESULT_COLUMNS
     got = _by_point(rows)
     assert len(got) == 6
     point = (1.5, 90.0)
@@ -165,3 +165,78 @@ def test_outputs_in_a_missing_folder_fail_before_running(tmp_path, capsys):
     assert main(["run", "--duration", "0.1", "--csv", str(missing)]) == 2
     err = capsys.readouterr().err
     assert str(missing) in err and err.count("\n") == 1
+
+
+# --- issue 14, part 3: sweeps that never hang (the Dask cases are in test_sweep_cluster.py) -------
+def test_grid_values_as_a_list_or_log_spaced():
+    assert parse_grid("target_deg=40,75,110").values == (40.0, 75.0, 110.0)
+    logs = parse_grid("gsc.large.kd=log:1e-8:1e-6:9").values
+    assert len(logs) == 9 and logs[0] == 1e-8 and logs[-1] == 1e-6 and logs[4] == pytest.approx(1e-7)
+    assert all(b / a == pytest.approx(logs[1] / logs[0]) for a, b in zip(logs, logs[1:]))
+    for bad, msg in [("target_deg=40,900", "outside the allowed range"),
+                     ("target_deg=40,40", "appears twice"),
+                     ("gsc.large.kd=log:0:1e-6:3", "log spacing needs START and STOP above 0"),
+                     ("target_deg=log:1:2", "expected NAME=START:STOP:N")]:
+        with pytest.raises(P.ParamError, match=msg):
+            parse_grid(bad)
+
+
+def test_an_existing_out_is_refused_unless_resume_or_force(tmp_path, capsys):
+    out = tmp_path / "o.csv"
+    args = ["sweep", "--controller", "epc", "--grid", "target_deg=40,60", "--duration", "0.2",
+            "--workers", "1", "--out", str(out)]
+    assert main(args) == 0
+    out.write_text(out.read_text() + "precious\n")
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "exists" in err and "--resume" in err and "--force" in err and err.count("\n") == 1
+    assert "precious" in out.read_text()
+    assert main([*args, "--force"]) == 0
+    assert "precious" not in out.read_text() and len(_rows(out)[1]) == 2
+
+
+def test_resume_repairs_a_cut_last_line_and_reruns_its_point(tmp_path, base):
+    out = tmp_path / "cut.csv"
+    axes = [Axis("target_deg", (40.0, 60.0, 80.0))]
+    run_sweep("epc", axes, base, 0.3, out, workers=1, progress=False)
+    whole = out.read_text()
+    out.write_text(whole[: whole.rstrip("\n").rfind("\n") + 1] + whole.rstrip("\n").rsplit("\n", 1)[1][:9])  # kill -9
+    again = run_sweep("epc", axes, base, 0.3, out, workers=1, resume=True, progress=False)
+    assert (again["ran"], again["repaired_rows"]) == (1, 1)
+    header, rows = _rows(out)
+    assert all(len(r) == len(header) for r in rows)
+    assert sorted(float(r[0]) for r in rows) == [40.0, 60.0, 80.0]
+
+
+def test_a_failing_trial_is_a_row_with_its_message(monkeypatch, base):
+    import armlab.batch_control
+    from armlab.sweep import run_chunk
+
+    real = armlab.batch_control.run_batch
+
+    def fails_at_60(values, *a, **k):
+        if any(v["target_deg"] == 60.0 for v in values):
+            raise FloatingPointError("the muscle\nblew up")
+        return real(values, *a, **k)
+
+    monkeypatch.setattr(armlab.batch_control, "run_batch", fails_at_60)
+    rows = run_chunk("epc", 0.3, base, ["target_deg"], [(40.0,), (60.0,), (80.0,)])
+    by = {r[0]: r for r in rows}
+    assert by[60.0][-1] == "FloatingPointError: the muscle blew up"
+    assert all(x is None for x in by[60.0][1:-1])
+    final = 1 + METRIC_COLUMNS.index("final_angle_deg")
+    assert by[40.0][-1] == by[80.0][-1] == "" and by[40.0][final] is not None and by[60.0][final] is None
+
+
+def test_too_big_a_grid_is_refused_before_anything_runs_with_an_estimate(tmp_path, capsys):
+    out = tmp_path / "big.csv"
+    grid = ["--grid", "target_deg=10:120:1000", "--grid", "payload_kg=0:1:200"]
+    assert main(["sweep", "--controller", "epc", *grid, "--duration", "30", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "200000 trials is more than --max-trials 100000" in err and "about" in err and err.count("\n") == 1
+    assert not out.exists()
+    assert main(["sweep", "--controller", "epc", *grid, "--duration", "30", "--out", str(out), "--dry-run"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("200000 trials: about ") and "measured" in printed and "more than --max-trials" in printed
+    assert not out.exists()

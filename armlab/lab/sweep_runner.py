@@ -89,7 +89,7 @@ class BackgroundSweep:
         error = ""
         wall = 0.0
         try:
-            summary = run_sweep(controller, axes, base, duration_s, out, workers=1, progress=False,
+            summary = run_sweep(controller, axes, base, duration_s, out, workers=1, progress=False, force=True,
                                 chunk=max(1, self._state.total // 20), on_rows=on_rows,
                                 cancel=self._cancel)
             wall = summary["wall_s"]

@@ -136,7 +136,8 @@ class SweepPanel:
         self.best.value = options[0]
         if len(s.axes) <= 2:
             header = [a.name for a in s.axes] + METRIC_COLUMNS
-            data = np.array([[math.nan if x is None else float(x) for x in r] for r in s.rows], dtype=float)
+            data = np.array([[math.nan if x is None else float(x) for x in r[: len(header)]] for r in s.rows],
+                            dtype=float)
             fig = draw_results(s.axes, header, data, metric)
             fig.canvas.draw()
             self.image.image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
