@@ -412,8 +412,6 @@ def cmd_sweep(args) -> int:
                                "coarsen the grid or raise --max-trials")
         print(f"{n} trials: {guess}" + (f"; more than --max-trials {args.max_trials}" if over else ""))
         return 0
-    if out.exists() and not (args.resume or args.force):
-        raise P.ParamError(f"--out {out} exists: --resume finishes that sweep, --force starts it over")
     try:
         summary = run_sweep(args.controller, axes, base, args.duration, out, workers=args.workers,
                             dask_address=args.dask, resume=args.resume, model_path=args.model,
@@ -432,7 +430,8 @@ def cmd_sweep(args) -> int:
               file=sys.stderr)
     lost = summary["lost_workers"]
     on = f"{summary['workers']} {'Dask worker threads' if args.dask else 'local workers'}"
-    print(f"{summary['ran']} trials run on {on} ({summary['failed']} failed: see the error column), "
+    failed = f" ({summary['failed']} failed: see the error column)" if summary["failed"] else ""
+    print(f"{summary['ran']} trials run on {on}{failed}, "
           f"{summary['skipped']} already in {out}, {summary['wall_s']:.1f} s wall, "
           f"{summary['retries']} chunks run again, {len(lost)} workers lost"
           + (f" ({', '.join(lost)})" if lost else ""))
