@@ -27,11 +27,9 @@ import numpy as np
 from . import params as P
 from .cluster import CONNECT_TIMEOUT_S, WORKER_TIMEOUT_S, ClusterLost, ClusterWatch, connect
 from .lifeline import process_pool, terminate_workers
-from .metrics import KEYS
 from .progress import add_progress_flag, progress_bar
+from .sweep_file import METRIC_COLUMNS, RESULT_COLUMNS, plot_results, point_key, points_done, rows_in
 
-METRIC_COLUMNS = list(KEYS) + ["diverged"]
-RESULT_COLUMNS = METRIC_COLUMNS + ["error"]  # error: why a trial failed, empty when it ran
 MAX_TRIALS = 100_000  # --max-trials' default: a bigger grid is a mistake more often than not
 MAX_CHUNK = 256  # arms per batch: past this the vectorised math gains nothing
 MAX_RETRIES = 3
@@ -94,10 +92,6 @@ def grid_points(axes: list[Axis]) -> list[tuple[float, ...]]:
     return list(itertools.product(*(a.values for a in axes)))
 
 
-def point_key(point) -> tuple[str, ...]:
-    return tuple(repr(float(x)) for x in point)
-
-
 def _row(point, metrics: dict | None, error: str = "") -> list:
     return list(point) + [None if metrics is None else metrics.get(k) for k in METRIC_COLUMNS] + [error]
 
@@ -151,29 +145,6 @@ def _shutdown(executor: Executor, wait: bool) -> None:
         executor.shutdown(wait=wait)
 
 
-def _points_done(out: Path, header: list[str], names: list[str]) -> tuple[set, int]:
-    """Keys of the points already in ``out`` and how many cut rows were dropped from it.
-
-    A last line without its newline (a kill -9, a full disk) is cut off the file, so that its
-    point runs again and the next row starts on a line of its own; so is a row of the wrong width.
-    """
-    data = out.read_bytes()
-    dropped = 0
-    if data and not data.endswith(b"\n"):
-        data = data[: data.rfind(b"\n") + 1]
-        dropped += 1
-    rows = list(csv.reader(data.decode().splitlines()))
-    if rows and rows[0] != header:
-        raise P.ParamError(f"--resume: {out} has columns {rows[0][:len(names)]}..., this sweep "
-                           f"{names + ['...']} (a sweep of another armlab version or grid); start a new --out")
-    good = [r for r in rows[1:] if len(r) == len(header)]
-    dropped += sum(1 for r in rows[1:] if r and len(r) != len(header))
-    if dropped:
-        with open(out, "w", newline="") as fh:
-            csv.writer(fh).writerows([header] + good)
-    return {point_key(float(x) for x in r[: len(names)]) for r in good}, dropped
-
-
 def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duration_s: float,
               out: Path, workers: int = 0, dask_address: str | None = None, resume: bool = False,
               model_path: str | None = None, chunk: int = 0, progress: bool | None = None,
@@ -203,7 +174,7 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
             differs = sorted(k for k in setup if before is None or before.get(k) != json.loads(json.dumps(setup[k])))
             raise P.ParamError(f"--resume: {out} was run with another setup ({', '.join(differs)} differ"
                                f"{'; no ' + setup_path.name if before is None else ''}); start a new --out")
-        done, repaired = _points_done(out, header, names)
+        done, repaired = points_done(out, header, names)
     todo = [p for p in points if point_key(p) not in done]
     client = watch = None
     if dask_address:
@@ -319,60 +290,6 @@ def duration_text(seconds: float) -> str:
     return f"{seconds:.0f} s"
 
 
-def read_results(path: Path) -> tuple[list[str], np.ndarray]:
-    """Header and a float array (None → nan, True/False → 1/0) of a sweep CSV's numeric columns
-    (the swept values and the metrics; not the error text)."""
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    header = [c for c in rows[0] if c != "error"]
-    words = {"": math.nan, "None": math.nan, "True": 1.0, "False": 0.0}
-
-    def num(x: str) -> float:
-        return words[x] if x in words else float(x)
-
-    data = [[num(x) for x in r[: len(header)]] for r in rows[1:]]
-    return header, np.array(data, dtype=float).reshape(-1, len(header))
-
-
-def draw_results(axes: list[Axis], header: list[str], data: np.ndarray, metric: str):
-    """A matplotlib Figure: heat map of ``metric`` over two parameters, a curve over one."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    if metric not in header:
-        raise P.ParamError(f"--plot: unknown metric '{metric}'; choose from {', '.join(METRIC_COLUMNS)}")
-    col = header.index(metric)
-    fig = Figure(figsize=(6.4, 4.8), dpi=110)
-    FigureCanvasAgg(fig)  # no pyplot: safe from the lab's threads
-    ax = fig.add_subplot()
-    if len(axes) == 1:
-        order = np.argsort(data[:, 0])
-        ax.plot(data[order, 0], data[order, col], "o-")
-        ax.set_xlabel(axes[0].name)
-        ax.set_ylabel(metric)
-    else:
-        xs, ys = np.array(axes[0].values), np.array(axes[1].values)
-        grid = np.full((len(ys), len(xs)), np.nan)
-        for row in data:
-            i = int(np.argmin(np.abs(ys - row[1])))
-            j = int(np.argmin(np.abs(xs - row[0])))
-            grid[i, j] = row[col]
-        mesh = ax.pcolormesh(xs, ys, np.ma.masked_invalid(grid), shading="nearest", cmap="viridis")
-        fig.colorbar(mesh, ax=ax, label=f"{metric} (blank: none)")
-        ax.set_xlabel(axes[0].name)
-        ax.set_ylabel(axes[1].name)
-    ax.set_title(f"{metric} over the sweep")
-    fig.tight_layout()
-    return fig
-
-
-def plot_results(path: Path, axes: list[Axis], metric: str, png: Path) -> Path:
-    """Heat map (or curve) of ``metric`` from a sweep CSV, saved as PNG."""
-    header, data = read_results(path)
-    draw_results(axes, header, data, metric).savefig(png)
-    return png
-
-
 def cmd_sweep(args) -> int:
     from .cli import resolve_values
     from .controllers import CONTROLLERS
@@ -421,7 +338,7 @@ def cmd_sweep(args) -> int:
         print(f"\ninterrupted: the rows finished so far are in {out}; rerun with --resume", file=sys.stderr)
         return 130
     except ClusterLost as exc:
-        have = _rows_in(out)
+        have = rows_in(out)
         print(f"armlab: sweep stopped: {exc}; {have} of {n} trials are in {out}: run the same command "
               "with --resume to finish it", file=sys.stderr)
         return 1
@@ -439,14 +356,6 @@ def cmd_sweep(args) -> int:
         png = plot_results(out, axes, args.plot, out.with_suffix(f".{args.plot}.png"))
         print(f"plot: {png}")
     return 0
-
-
-def _rows_in(out: Path) -> int:
-    try:
-        with open(out, newline="") as fh:
-            return max(0, sum(1 for _ in csv.reader(fh)) - 1)
-    except OSError:
-        return 0
 
 
 def register_cli(sub) -> None:

@@ -14,7 +14,8 @@ import numpy as np
 import viser
 
 from .. import params as P
-from ..sweep import METRIC_COLUMNS, Axis, draw_results
+from ..sweep import Axis
+from ..sweep_file import METRIC_COLUMNS, draw_results
 from .gui import tell
 from .loop import LabLoop
 from .sweep_runner import MAX_TRIALS, BackgroundSweep
