@@ -14,7 +14,8 @@ import numpy as np
 import viser
 
 from .. import params as P
-from ..sweep import METRIC_COLUMNS, Axis, draw_results
+from ..sweep import Axis
+from ..sweep_file import METRIC_COLUMNS, draw_results
 from .gui import tell
 from .loop import LabLoop
 from .sweep_runner import MAX_TRIALS, BackgroundSweep
@@ -136,7 +137,8 @@ class SweepPanel:
         self.best.value = options[0]
         if len(s.axes) <= 2:
             header = [a.name for a in s.axes] + METRIC_COLUMNS
-            data = np.array([[math.nan if x is None else float(x) for x in r] for r in s.rows], dtype=float)
+            data = np.array([[math.nan if x is None else float(x) for x in r[: len(header)]] for r in s.rows],
+                            dtype=float)
             fig = draw_results(s.axes, header, data, metric)
             fig.canvas.draw()
             self.image.image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
