@@ -7,7 +7,6 @@ presets × controllers; the reproduction report and the tests use :func:`compare
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ from . import params as P
 from .batch_control import run_batch
 from .controllers import CONTROLLERS
 from .plant import load_model
+from .progress import add_progress_flag, progress_bar
 from .sim import CONTROL_PERIOD_S, physics_substeps
 
 FINE_FACTOR = 20  # the fine-step run's physics step is the model's over this
@@ -108,6 +108,7 @@ def table(rows: list[Convergence]) -> str:
 
 
 def cmd_converge(args) -> int:
+    from .cli import emit_json
     from .presets import PRESETS, preset_values
 
     names = args.presets or list(PRESETS)
@@ -117,10 +118,14 @@ def cmd_converge(args) -> int:
             raise P.ParamError(f"unknown controller '{c}'; choose from {', '.join(CONTROLLERS)}")
     sets = dict(P.parse_assignment(s) for s in args.sets)
     cases = [(n, P.resolve(preset_values(n), sets)) for n in names]
-    rows = [r for c in controllers for r in compare_to_fine_step(cases, c, args.duration, args.model)]
+    rows = []
+    with progress_bar(len(controllers), "converge", args.progress, unit="controllers") as advance:
+        for c in controllers:
+            rows += compare_to_fine_step(cases, c, args.duration, args.model)
+            advance(1)
     bad = [r for r in rows if r.failures()]
     if args.json:
-        print(json.dumps([asdict(r) | {"failures": r.failures()} for r in rows]))
+        emit_json(args, [asdict(r) | {"failures": r.failures()} for r in rows])
     else:
         print(f"each run at the model's step against the same run at a {FINE_FACTOR}x smaller one "
               f"({args.duration:g} s; first / fine)")
@@ -140,4 +145,5 @@ def register_cli(sub) -> None:
                    help="override one parameter in every case")
     p.add_argument("--model", help="MJCF path (default: models/elbow.xml)")
     p.add_argument("--json", action="store_true", help="print one JSON array")
+    add_progress_flag(p)
     p.set_defaults(func=cmd_converge)

@@ -14,7 +14,6 @@ OpenSim does not enforce the joint range either; a case that reaches MuJoCo's li
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 
@@ -25,6 +24,7 @@ from . import params as P
 from .metrics import step_info
 from .plant import MUSCLES, apply_plant_params, load_model, moment_arms, plant_values
 from .presets import preset_values
+from .progress import add_progress_flag, progress_bar
 from .trial import Trial, run_trial
 
 GEOMETRY_ANGLES_DEG = tuple(range(0, 131, 5))
@@ -203,8 +203,9 @@ def _physics_dt(model_path) -> float:
     return float(load_model(model_path)[0].opt.timestep)
 
 
-def validate(cases=CASES, duration_s: float = 3.0, model_path=None, fine_dt_s: float | None = FINE_DT_S) -> dict:
-    """Everything ``armlab validate --json`` prints."""
+def validate(cases=CASES, duration_s: float = 3.0, model_path=None, fine_dt_s: float | None = FINE_DT_S,
+             advance=lambda n=1: None) -> dict:
+    """Everything ``armlab validate --json`` prints; ``advance()`` after each case (progress)."""
     import opensim
 
     from . import osim_arm
@@ -218,8 +219,13 @@ def validate(cases=CASES, duration_s: float = 3.0, model_path=None, fine_dt_s: f
         "joint_range_deg": [math.degrees(lo), math.degrees(hi)],  # MuJoCo's limits; OpenSim has none
         # on a figure plant, whose payload the gravity and inertia columns then include
         "geometry": geometry_check(plant_values(case_by_name("epc-fig6").values()), model_path),
-        "cases": [run_case(c, duration_s, model_path, fine_dt_s) for c in cases],
+        "cases": [_counted(run_case(c, duration_s, model_path, fine_dt_s), advance) for c in cases],
     }
+
+
+def _counted(result: dict, advance) -> dict:
+    advance(1)
+    return result
 
 
 # --- output -----------------------------------------------------------------------------------
@@ -287,8 +293,14 @@ def cmd_validate(args) -> int:
         return _fail(f"armlab validate needs OpenSim 4.6 (pip install 'armlab[validate]'): {exc}")
     if args.json:  # OpenSim's console log writes to stdout, which must hold the JSON alone
         opensim.Logger.setLevelString("error")
-    result = validate(cases, args.duration, args.model, args.fine_dt or None)
-    print(json.dumps(result) if args.json else format_report(result))
+    from .cli import emit_json
+
+    with progress_bar(len(cases), "validate", args.progress, unit="cases") as advance:
+        result = validate(cases, args.duration, args.model, args.fine_dt or None, advance)
+    if args.json:
+        emit_json(args, result)
+    else:
+        print(format_report(result))
     return 0
 
 
@@ -301,4 +313,5 @@ def register_cli(subparsers) -> None:
                      help=f"also run armlab at this physics step (default {FINE_DT_S:g} s; 0: skip)")
     sub.add_argument("--model", help="MJCF path (default: models/elbow.xml)")
     sub.add_argument("--json", action="store_true", help="print one JSON document")
+    add_progress_flag(sub)
     sub.set_defaults(func=cmd_validate)
