@@ -20,7 +20,7 @@ from .controllers import make_controller
 from .controllers.constant import ConstantController
 from .controllers.epc import EpcController
 from .controllers.fepc import FepcController, FepcGscController
-from .controllers.gsc import EpcGscController
+from .controllers.gsc import ERROR_ONLY, SETTLE, EpcGscController
 from .controllers.schemes import FepcFreezeGsc, FepcThenGsc
 from .metrics import response_metrics
 from .muscle import MIN_ACTIVATION
@@ -62,8 +62,29 @@ class _Fepc:
         return _clip(self.ff + self.reflex(sim))
 
 
+class _Still:
+    """``StillDetector`` across the batch: (N,) arrays, each arm on its own."""
+
+    def __init__(self, detectors):
+        self.speed = np.array([d.speed for d in detectors], dtype=float)  # rad/s
+        self.hold = np.array([d.hold for d in detectors], dtype=float)  # s
+        self.moved = np.array([d.moved for d in detectors], dtype=bool)
+        self.since = np.array([math.nan if d.still_since is None else d.still_since
+                               for d in detectors], dtype=float)  # s, NaN = not still
+
+    def update(self, velocity: np.ndarray, t: float) -> np.ndarray:
+        """(N,) bool: still for the hold time, after having moved."""
+        fast = np.abs(velocity) >= self.speed
+        self.moved |= fast
+        self.since[fast] = math.nan
+        still = ~fast & self.moved  # still before the muscles have pulled is not "settled"
+        self.since[still & np.isnan(self.since)] = t
+        return still & (t - self.since >= self.hold)
+
+
 class _Pid:
-    """``GainScheduledPid`` and its ``PidClock`` across the batch; state arrays are (N,).
+    """``GainScheduledPid``, its ``PidGate`` and its ``PidClock`` across the batch; state arrays
+    are (N,).
 
     Gains are stored pre-multiplied by the global gain per band, (N, 3) in band order
     small, medium, large, because the scalar code evaluates G·Kp before multiplying by e.
@@ -80,6 +101,7 @@ class _Pid:
 
         self.large, self.small = per_arm("threshold_large_deg"), per_arm("threshold_small_deg")  # deg
         self.gate, self.units = per_arm("gate_deg"), per_arm("error_units_per_rad")  # deg, 1/rad
+        self.mode = np.array([s.gate_mode for s in scheds], dtype=int)
         self.g_kp, self.g_ki, self.g_kd = per_band("kp"), per_band("ki"), per_band("kd")
         self.lo = np.array([c.pid.i_bounds[0] for c in ctrls], dtype=float)
         self.hi = np.array([c.pid.i_bounds[1] for c in ctrls], dtype=float)
@@ -89,42 +111,54 @@ class _Pid:
         self.integral = np.array([c.pid.integral for c in ctrls], dtype=float)
         self.p = np.array([c.pid.p for c in ctrls], dtype=float)
         self.d = np.array([c.pid.d for c in ctrls], dtype=float)
+        self.output = np.array([c.pid.output for c in ctrls], dtype=float)
         self.band = np.array([c.pid.band for c in ctrls], dtype=int)
-        self.gate_open = np.array([c.pid.gate_open for c in ctrls], dtype=bool)
+        self.gate_open = np.array([c.pid.gate.open for c in ctrls], dtype=bool)
+        self.still = _Still([c.pid.gate.still for c in ctrls])
         self._rows = np.arange(len(ctrls))
 
-    def clock(self, sim: BatchSim) -> tuple[np.ndarray, np.ndarray, float]:
-        """Error e (N,) rad, its rate −q̇ (N,) rad/s, and the time since the last call (s)."""
+    def observe(self, sim: BatchSim) -> tuple[np.ndarray, np.ndarray, float]:
+        """Error e (N,) rad, its rate −q̇ (N,) rad/s, and the time since the last call (s), as
+        ``GscMixin.observe``; the gate watches the joint."""
         t = sim.time
         dt = 0.0 if self.last_time is None else max(0.0, t - self.last_time)
         self.last_time = t
-        return self.target - sim.angle, -sim.velocity, dt
+        e = self.target - sim.angle
+        self.watch(e, sim.velocity, t)
+        return e, -sim.velocity, dt
+
+    def watch(self, e: np.ndarray, velocity: np.ndarray, t: float) -> None:
+        """``PidGate.update`` for every arm: e (N,) rad, velocity (N,) rad/s at time t (s)."""
+        still = self.still.update(velocity, t)
+        near = np.abs(np.degrees(e)) <= self.gate
+        self.gate_open = np.where(self.mode == ERROR_ONLY, near,
+                                  np.where(self.mode == SETTLE, self.gate_open | near | still, self.gate_open))
 
     def update(self, e: np.ndarray, e_dot: np.ndarray, dt: float, on: np.ndarray | None = None) -> np.ndarray:
-        """Correction (N,) activation; arms outside ``on`` (N,) bool neither change state nor
-        correct, as a scalar PID that is not called that step."""
+        """Correction (N,) activation where the gate is open; arms outside ``on`` (N,) bool
+        neither change state nor correct, as a scalar PID that is not called that step."""
         abs_deg = np.abs(np.degrees(e))
-        gate = abs_deg <= self.gate
+        gate = self.gate_open if on is None else self.gate_open & on
         band = np.where(gate, np.where(abs_deg > self.large, 3, np.where(abs_deg > self.small, 2, 1)), 0)
         j = self._rows, np.maximum(band - 1, 0)
         e_u = e * self.units
         p = np.where(gate, self.g_kp[j] * e_u, 0.0)
         d = np.where(gate, self.g_kd[j] * e_dot * self.units, 0.0)
         acc = np.clip(self.integral + self.g_ki[j] * e_u * dt, self.lo, self.hi)
+        self.integral = np.where(gate, acc, self.integral)  # a shut gate holds the integrator
+        out = np.where(gate, p + self.integral + d, 0.0)
         if on is None:
-            self.band, self.gate_open, self.p, self.d = band, gate, p, d
+            self.band, self.p, self.d, self.output = band, p, d, out
         else:
             self.band = np.where(on, band, self.band)
-            self.gate_open = np.where(on, gate, self.gate_open)
             self.p, self.d = np.where(on, p, self.p), np.where(on, d, self.d)
-            gate = gate & on
-        self.integral = np.where(gate, acc, self.integral)  # a shut gate holds the integrator
-        return np.where(gate, p + self.integral + d, 0.0)
+            self.output = np.where(on, out, self.output)
+        return out
 
     def signals(self) -> dict[str, np.ndarray]:
         """The scalar PID's signals, each (N,)."""
         return {"band": self.band.astype(float), "gate_open": self.gate_open.astype(float),
-                "p": self.p.copy(), "i": self.integral.copy(), "d": self.d.copy()}
+                "p": self.p.copy(), "i": self.integral.copy(), "d": self.d.copy(), "pid": self.output.copy()}
 
 
 class _EpcGsc:
@@ -135,7 +169,7 @@ class _EpcGsc:
         self.pid = _Pid(ctrls)
 
     def compute(self, sim: BatchSim) -> np.ndarray:
-        corr = self.pid.update(*self.pid.clock(sim))
+        corr = self.pid.update(*self.pid.observe(sim))
         u = self.ff.copy()
         u[:, 0] = _clip(self.ff[:, 0] + corr)
         return u
@@ -152,7 +186,7 @@ class _FepcGsc(_Fepc):
         self.pid = _Pid(ctrls)
 
     def compute(self, sim: BatchSim) -> np.ndarray:
-        corr = self.pid.update(*self.pid.clock(sim))
+        corr = self.pid.update(*self.pid.observe(sim))
         u = self.ff + self.reflex(sim)
         u[:, 0] += corr
         return _clip(u)
@@ -170,10 +204,12 @@ class _Segmented(_Fepc):
     def __init__(self, ctrls):
         super().__init__(ctrls)
         self.pid = _Pid(ctrls)
+        self.still = _Still([c.still for c in ctrls])  # the scheme's own stillness (scheme.*)
         self.segment = np.array([c.segment for c in ctrls], dtype=int)
         self.switch_time = np.array([c.switch_time for c in ctrls], dtype=float)
 
     def _switch(self, now: np.ndarray, t: float) -> None:
+        now = now & (self.segment == 0)
         self.segment = np.where(now, 1, self.segment)
         self.switch_time = np.where(now, t, self.switch_time)
 
@@ -183,16 +219,17 @@ class _Segmented(_Fepc):
 
 
 class _FreezeGsc(_Segmented):
-    """Scheme 1 (``fepc-freeze-gsc``): FEPC until |e| < e_fix, then a* + gated GSC on the
-    flexor and a_ant on the extensor."""
+    """Scheme 1 (``fepc-freeze-gsc``): FEPC until |e| < e_fix or the joint is still, then
+    a* + gated GSC on the flexor and a_ant on the extensor."""
 
     def __init__(self, ctrls):
         super().__init__(ctrls)
         self.e_fix = np.array([c.e_fix for c in ctrls], dtype=float)  # rad
 
     def compute(self, sim: BatchSim) -> np.ndarray:
-        e, e_dot, dt = self.pid.clock(sim)
-        self._switch((self.segment == 0) & (np.abs(e) < self.e_fix), sim.time)
+        e, e_dot, dt = self.pid.observe(sim)
+        still = self.still.update(sim.velocity, sim.time)
+        self._switch((np.abs(e) < self.e_fix) | still, sim.time)
         gsc = self.segment == 1
         corr = self.pid.update(e, e_dot, dt, gsc)
         fepc = _clip(self.ff + self.reflex(sim))
@@ -205,25 +242,9 @@ class _ThenGsc(_Segmented):
     """Scheme 2 (``fepc-then-gsc``): FEPC until the joint has been still (|q̇| < still speed
     for the still time, after it first moved), then gated GSC on top of the live FEPC."""
 
-    def __init__(self, ctrls):
-        super().__init__(ctrls)
-        self.still_speed = np.array([c.still_speed for c in ctrls], dtype=float)  # rad/s
-        self.still_time = np.array([c.still_time for c in ctrls], dtype=float)  # s
-        self.still_since = np.array([math.nan if c.still_since is None else c.still_since
-                                     for c in ctrls], dtype=float)  # s, NaN = not still
-        self.moved = np.array([c.moved for c in ctrls], dtype=bool)
-
     def compute(self, sim: BatchSim) -> np.ndarray:
-        e, e_dot, dt = self.pid.clock(sim)
-        t, waiting = sim.time, self.segment == 0
-        fast = np.abs(sim.velocity) >= self.still_speed
-        moving = waiting & fast
-        self.moved |= moving
-        self.still_since[moving] = math.nan
-        # still before the muscles have pulled is not "settled": only arms that moved count
-        still = waiting & ~fast & self.moved
-        self.still_since[still & np.isnan(self.still_since)] = t
-        self._switch(still & (t - self.still_since >= self.still_time), t)
+        e, e_dot, dt = self.pid.observe(sim)
+        self._switch(self.still.update(sim.velocity, sim.time), sim.time)
         gsc = self.segment == 1
         u = self.ff + self.reflex(sim)
         u[:, 0] += self.pid.update(e, e_dot, dt, gsc)  # + 0.0 where GSC is off

@@ -26,6 +26,13 @@ class Param:
     description: str
     group: str  # which panel / controller the parameter belongs to
     step: float = 0.0  # slider resolution; 0 = derived from the range
+    # a choice: the value is the index of one of these names (lo 0, hi len − 1, step 1); the
+    # lab shows a dropdown, --set takes the index or the name
+    choices: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if self.choices and (self.lo, self.hi, self.step) != (0.0, len(self.choices) - 1.0, 1.0):
+            raise ValueError(f"{self.name}: a choice parameter runs 0..{len(self.choices) - 1} in steps of 1")
 
     @property
     def resolution(self) -> float:
@@ -36,7 +43,19 @@ class Param:
 
     @property
     def range_text(self) -> str:
+        if self.choices:
+            return "{" + ", ".join(f"{i}={c}" for i, c in enumerate(self.choices)) + "}"
         return f"[{self.lo:g}, {self.hi:g}]"
+
+    def choice(self, value: float) -> str:
+        """The name of a choice parameter's value ('' for a numeric parameter)."""
+        return self.choices[int(value)] if self.choices else ""
+
+
+def choice_param(name: str, choices: tuple[str, ...], default: str, description: str, group: str) -> Param:
+    """A parameter that picks one of ``choices``; its value is the index (params are floats)."""
+    return Param(name, "-", 0.0, len(choices) - 1.0, float(choices.index(default)), description, group, 1.0,
+                 choices)
 
 
 def _muscle(prefix: str, f0: float, l0: float, ls: float, penn_deg: float, who: str) -> list[Param]:
@@ -60,6 +79,9 @@ def _band(band: str, kp: float, ki: float, kd: float, when: str) -> list[Param]:
     ]
 
 
+GATE_MODES = ("settle", "error", "ungated")  # gsc.gate_mode: 0, 1, 2
+
+
 def _controller_params() -> list[Param]:
     """The EPC family (DESIGN §3). Defaults are the paper's (Table 1) where it gives them."""
     return [
@@ -81,8 +103,18 @@ def _controller_params() -> list[Param]:
         Param("gsc.error_units_per_rad", "1/rad", 1.0, 1e6, 1e6,
               "the unit the PID reads e in: 1e6 = micro-radian (DESIGN §3), 57.2958 = degree"
               " (Table 1 read literally: the PID then does nothing), 1 = radian", "gsc", 1.0),
+        choice_param("gsc.gate_mode", GATE_MODES, "settle",
+                     "when the PID (integrator included) acts: settle = from when the joint is still after"
+                     " moving or |e| <= gate_deg, whichever comes first, until the target changes (DESIGN §3);"
+                     " error = only while |e| <= gate_deg (the first reading); ungated = from t = 0", "gsc"),
         Param("gsc.gate_deg", "deg", 0.0, 130.0, 5.0,
-              "PID (integrator included) acts only while |e| <= gate; 130 = never gated (paper Fig. 8)", "gsc", 0.1),
+              "the PID engages once |e| <= this (gate_mode error: acts only while it is); 130 = never gated"
+              " (paper Fig. 8)", "gsc", 0.1),
+        Param("gsc.still_deg_s", "deg/s", 0.0, 50.0, 0.5,
+              "gate_mode settle: the joint counts as still below this speed, once it has moved at least this"
+              " fast since the target was set (at rest before the muscles pull is not settled)", "gsc", 0.01),
+        Param("gsc.still_time_s", "s", 0.0, 5.0, 0.2,
+              "gate_mode settle: the PID engages once the joint was still this long", "gsc", 0.01),
         # FEPC: EPC with fiber-length and fiber-velocity feedback
         Param("fepc.k_l", "1/L0", 0.0, 10.0, 1.0, "activation per optimal-fiber-length of stretch beyond equilibrium", "fepc", 0.01),
         Param("fepc.k_v", "1/(Vmax*L0)", 0.0, 10.0, 1.0, "activation per normalized lengthening velocity", "fepc", 0.01),
@@ -90,8 +122,11 @@ def _controller_params() -> list[Param]:
         Param("scheme.e_fix_deg", "deg", 0.0, 45.0, 2.0,
               "scheme 1 freezes FEPC's length at equilibrium and hands over to GSC once |e| < this"
               " (not in the paper; with 5 deg the switch comes mid-rise and a_ant 0.2 needs 32 s to come within 0.1 deg, 8 s with 2)", "scheme", 0.1),
-        Param("scheme.still_deg_s", "deg/s", 0.0, 50.0, 0.5, "scheme 2: the joint counts as still below this speed", "scheme", 0.01),
-        Param("scheme.still_time_s", "s", 0.0, 5.0, 0.2, "scheme 2 adds GSC once the joint was still this long", "scheme", 0.01),
+        Param("scheme.still_deg_s", "deg/s", 0.0, 50.0, 0.5,
+              "the schemes: the joint counts as still below this speed (after it first moved)", "scheme", 0.01),
+        Param("scheme.still_time_s", "s", 0.0, 5.0, 0.2,
+              "scheme 2 adds GSC once the joint was still this long; scheme 1 hands over then too if |e|"
+              " never came below e_fix_deg", "scheme", 0.01),
     ]
 
 
@@ -130,12 +165,16 @@ def check_value(name: str, value: object) -> float:
         raise ParamError(f"unknown parameter '{name}' (see `armlab params`)")
     if isinstance(value, bool) or not isinstance(value, (int, float, str)):
         raise ParamError(f"{name}: expected a number in {p.range_text} {p.unit}, got {type(value).__name__}")
+    if p.choices and isinstance(value, str) and value.strip() in p.choices:
+        return float(p.choices.index(value.strip()))
     try:
         v = float(value)
     except ValueError:
         raise ParamError(f"{name}: '{value}' is not a number; allowed {p.range_text} {p.unit}") from None
     if not math.isfinite(v) or not (p.lo <= v <= p.hi):
         raise ParamError(f"{name}={value} is outside the allowed range {p.range_text} {p.unit}")
+    if p.choices and v != int(v):
+        raise ParamError(f"{name}={value} is not one of {p.range_text}")
     return v
 
 
@@ -165,7 +204,8 @@ def in_groups(groups: Iterable[str]) -> list[Param]:
 def table() -> str:
     """All parameters as an aligned text table for ``armlab params``."""
     rows = [("name", "unit", "default", "range", "description")]
-    rows += [(p.name, p.unit, f"{p.default:g}", p.range_text, p.description) for p in PARAMS]
+    rows += [(p.name, p.unit, f"{p.default:g}" + (f" ({p.choice(p.default)})" if p.choices else ""),
+              p.range_text, p.description) for p in PARAMS]
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     return "\n".join(
         "  ".join(c.ljust(w) for c, w in zip(r[:4], widths)) + "  " + r[4] for r in rows

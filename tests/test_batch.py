@@ -12,6 +12,7 @@ from armlab.batch_control import VECTORISED, _PerArm, batch_controller, run_batc
 from armlab.controllers import CONTROLLERS
 from armlab.controllers.schemes import FepcThenGsc
 from armlab.metrics import KEYS, trial_metrics
+from armlab.plant import plant_values
 from armlab.sim import ArmSim
 from armlab.trial import run_trial
 
@@ -61,23 +62,31 @@ def test_batched_and_single_steps_agree_in_every_state(physics_dt):
 
 
 ALL_CONTROLLERS = ["constant", "epc", "fepc", "epc-gsc", "fepc-gsc", "fepc-freeze-gsc", "fepc-then-gsc"]
-GSC_SIGNALS = ("band", "gate_open", "p", "i", "d")
+GSC_SIGNALS = ("band", "gate_open", "p", "i", "d", "pid")
 TRIAL_S = 1.5
+SETTLE, ERROR_ONLY, UNGATED = (float(P.GATE_MODES.index(m)) for m in ("settle", "error", "ungated"))
 
 
 def _gsc_values():
-    """Three varied arms with their own GSC and scheme parameters. The last two gate wider than
-    the large-error threshold, so the large band runs too. In 1.5 s scheme 1 switches at a
-    different time in each arm. Scheme 2 never switches in the first, late in the second, and in
-    the third (4 ms of stillness) at the turn after the initial sag — at the very start instead
-    if the rule that the joint must have moved first were lost."""
+    """Five varied arms with their own GSC and scheme parameters, in every gate mode. Arms 1 and
+    2 gate wider than the large-error threshold, so the large band runs with the gate shut
+    otherwise. In 1.5 s scheme 1 switches at a different time in each arm. Scheme 2 never
+    switches in the first, late in the second, and in the third (4 ms of stillness) at the turn
+    after the initial sag — at the very start instead if the rule that the joint must have moved
+    first were lost. Arm 3 carries a payload its predictor does not know, so it stops short and
+    the joint's stillness opens the gate 8° from the target (and hands scheme 1 over: its e_fix
+    is never reached); arm 4 is ungated, its PID acting from t = 0."""
     extra = [
         {},
-        {"gsc.gate_deg": 8.0, "gsc.medium.ki": 1.6, "scheme.e_fix_deg": 3.0, "scheme.still_time_s": 0.1},
+        {"gsc.gate_mode": ERROR_ONLY, "gsc.gate_deg": 8.0, "gsc.medium.ki": 1.6, "scheme.e_fix_deg": 3.0,
+         "scheme.still_time_s": 0.1},
         {"gsc.gate_deg": 12.0, "gsc.threshold_small_deg": 0.5, "gsc.global_gain": 2.4e-7,
          "scheme.e_fix_deg": 8.0, "scheme.still_deg_s": 5.0, "scheme.still_time_s": 0.004},
+        {"model_error.payload_kg": 0.4, "gsc.still_deg_s": 2.0, "gsc.still_time_s": 0.05,
+         "scheme.still_time_s": 0.05, "scheme.e_fix_deg": 0.5},
+        {"gsc.gate_mode": UNGATED, "initial_deg": 50.0, "target_deg": 40.0},
     ]
-    return [P.resolve(v, e) for v, e in zip(_varied_values()[:3], extra)]
+    return [P.resolve(v, e) for v, e in zip(_varied_values() + [P.defaults()], extra)]
 
 
 def _assert_gsc_exercised(signals):
@@ -90,6 +99,13 @@ def _assert_gsc_exercised(signals):
     assert any(len(set(band[:, i][band[:, i] > 0].tolist())) >= 2 for i in range(band.shape[1])), \
         "no arm changed band with the gate open"
     assert set(band[band > 0].tolist()) == {1, 2, 3}
+    assert (band[:, 3] == 3).any(), "stillness never opened arm 3's gate far from its target"
+    if "switch_time" not in signals:  # a scheme runs FEPC first; row 0 is recorded before any compute
+        assert band[1, 4] > 0, "the ungated arm's PID did not act from the first step"
+    acting = band > 0
+    np.testing.assert_allclose(signals["pid"][acting], (signals["p"] + signals["i"] + signals["d"])[acting],
+                               rtol=0, atol=1e-15)
+    assert not signals["pid"][~acting].any(), "a correction while the PID was not acting"
     if "switch_time" in signals:
         final = signals["switch_time"][-1]
         switched = final[np.isfinite(final)]
@@ -117,7 +133,7 @@ def test_vectorised_gsc_state_follows_the_scalar_controllers_step_by_step(contro
     the same excitations and the same PID and scheme state in every arm."""
     values = _gsc_values()
     batched, scalar = batch_controller(controller, values)  # ``scalar`` is only read at build
-    sim = BatchSim(values)
+    sim = BatchSim([plant_values(v) for v in values])  # the plant carries the unknown payload
     sim.reset([v["initial_deg"] for v in values])
     trace = {}
     for _ in range(int(round(TRIAL_S / sim.dt))):
@@ -423,27 +439,43 @@ def test_the_physics_only_model_falls_back_to_the_full_one_when_the_lean_one_can
 
 @pytest.mark.parametrize("gated", [False, True])
 def test_vectorised_pid_equals_the_scalar_one_through_the_gate_the_bands_and_the_integrator_bounds(gated):
-    """Errors that sweep every band, shut the gate and hold one sign long enough to drive the
-    integrator into both of its bounds (trials do not get there); ``gated``: each arm's PID runs
-    only on some steps, as in the schemes before their switch."""
+    """Errors that sweep every band, shut the error-only gate and hold one sign long enough to
+    drive the integrator into both of its bounds (trials do not get there), with bursts of
+    motion and stillness that open the settle gate; ``gated``: each arm's PID runs only on some
+    steps, as in the schemes before their switch (its gate watches every step)."""
     values = _gsc_values()
     batched, scalar = batch_controller("epc-gsc", values)
     pid, n = batched.pid, len(values)
     rng = np.random.default_rng(5)
     at_bound = {"lo": np.zeros(n, bool), "hi": np.zeros(n, bool)}
-    bands = set()
+    bands, t = set(), 0.0
+    opened_far = np.zeros(n, bool)  # the gate opened while |e| was beyond gate_deg
+    gate_deg = np.array([v["gsc.gate_deg"] for v in values])
     for k in range(1200):
         sign = 1.0 if (k // 300) % 2 == 0 else -1.0
-        e = np.radians(sign * rng.uniform(0.0, 14.0, n))
-        e_dot, dt = rng.normal(0.0, 0.5, n), float(rng.uniform(0.0, 0.5))
+        # first beyond every gate, so that only stillness can open a settle gate
+        e = np.radians(sign * (rng.uniform(13.0, 20.0, n) if k < 200 else rng.uniform(0.0, 14.0, n)))
+        moving = (k // 40) % 3 == 0  # 40 steps of motion, then 80 of stillness
+        vel = rng.normal(0.0, 0.5 if moving else 0.001, n)
+        e_dot, dt = -vel, float(rng.uniform(0.0, 0.5))
+        t += dt
+        was_open = pid.gate_open.copy()
+        pid.watch(e, vel, t)
+        for i, c in enumerate(scalar):
+            c.pid.gate.update(e[i], vel[i], t)
+        opened_far |= ~was_open & pid.gate_open & (np.degrees(np.abs(e)) > gate_deg)
         on = rng.uniform(size=n) < 0.7 if gated else None
         got = pid.update(e, e_dot, dt, on)
         want = [c.pid.update(e[i], e_dot[i], dt) if on is None or on[i] else 0.0 for i, c in enumerate(scalar)]
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
         ref = {key: np.array([c.pid.signals()[key] for c in scalar]) for key in GSC_SIGNALS}
+        assert set(pid.signals()) == set(ref)
         for key, x in pid.signals().items():
             np.testing.assert_allclose(x, ref[key], rtol=0, atol=1e-12, err_msg=key)
         at_bound["lo"] |= pid.integral == pid.lo
         at_bound["hi"] |= pid.integral == pid.hi
         bands |= set(pid.band.tolist())
     assert at_bound["lo"].any() and at_bound["hi"].any() and bands == {0, 1, 2, 3}
+    modes = np.array([v["gsc.gate_mode"] for v in values])
+    assert opened_far[modes == SETTLE].any(), "stillness never opened a settle gate"
+    assert not opened_far[modes == ERROR_ONLY].any()

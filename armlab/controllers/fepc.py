@@ -48,14 +48,15 @@ class FepcController(EpcController):
 
 
 class FepcGscController(GscMixin, FepcController):
-    """FEPC and the gated GSC at the same time (the paper reports this coupling unstable)."""
+    """FEPC and the gated GSC at the same time (the paper reports this coupling unstable; on our
+    plants it settles, see static/help.md)."""
 
     name = "fepc-gsc"
     groups = ("activation", "model_error", "fepc", "gsc")
     summary = "FEPC and GSC at once (the paper calls it unstable)"
 
     def compute(self, snap):
-        e, e_dot, dt = self.clock(snap)
+        e, e_dot, dt = self.observe(snap)
         fb = self.feedback(snap)
         u_f = self.feedforward[0] + fb[0] + self.pid.update(e, e_dot, dt)
         return clip_activation(u_f), clip_activation(self.feedforward[1] + fb[1])

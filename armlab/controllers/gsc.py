@@ -4,8 +4,14 @@
 
 (Kp, Ki, Kd) come from the band of |e| (large > 5° ≥ medium > 1° ≥ small). G = 1.2e-7 per
 micro-radian is 0.12 activation per radian at Kp = 1; read per degree it would do nothing.
-The PID, integrator included, only acts while |e| ≤ gate ("raise the gain only near steady
-state", paper Fig. 8); outside the gate its output is zero and the integrator holds.
+
+The gate (``gsc.gate_mode``) says when the PID, integrator included, acts. ``settle`` (the
+default, DESIGN §3): EPC drives the transient; the PID engages once the arm approaches EPC's
+steady state — the joint has been still after moving, or |e| ≤ ``gsc.gate_deg``, whichever comes
+first — and stays engaged, in whichever band |e| picks, until the target changes. ``error``: only
+while |e| ≤ gate_deg (the first reading, kept for comparison: Table 1's large band and any
+predictor error beyond the gate are then never corrected). ``ungated``: from t = 0. While the
+gate is shut the PID's output is zero and the integrator holds.
 """
 
 from __future__ import annotations
@@ -14,10 +20,11 @@ import math
 from dataclasses import dataclass
 
 from ..muscle import MIN_ACTIVATION
-from ..params import ParamError
+from ..params import GATE_MODES, ParamError
 from .epc import EpcController
 
-BANDS = ("small", "medium", "large")  # signal `band` is 1, 2, 3 in this order; 0 = gate shut
+BANDS = ("small", "medium", "large")  # signal `band` is 1, 2, 3 in this order; 0 = PID not acting
+SETTLE, ERROR_ONLY, UNGATED = (GATE_MODES.index(m) for m in ("settle", "error", "ungated"))
 
 
 @dataclass(frozen=True)
@@ -37,6 +44,9 @@ class Schedule:
     global_gain: float  # activation per error unit
     gate_deg: float
     error_units_per_rad: float = 1e6  # micro-radians: the reading under which Table 1 works
+    gate_mode: int = SETTLE  # index into params.GATE_MODES
+    still_rad_s: float = math.radians(0.5)  # the gate's "still": |q̇| below this ...
+    still_time_s: float = 0.2  # ... for this long, after having moved
 
     @classmethod
     def from_values(cls, values: dict[str, float]) -> "Schedule":
@@ -53,7 +63,10 @@ class Schedule:
             gains=gains,  # type: ignore[arg-type]
             global_gain=values["gsc.global_gain"],
             gate_deg=values["gsc.gate_deg"],
-            error_units_per_rad=values.get("gsc.error_units_per_rad", 1e6),
+            error_units_per_rad=values["gsc.error_units_per_rad"],
+            gate_mode=int(values["gsc.gate_mode"]),
+            still_rad_s=math.radians(values["gsc.still_deg_s"]),
+            still_time_s=values["gsc.still_time_s"],
         )
 
     def band(self, abs_error_deg: float) -> int:
@@ -63,11 +76,62 @@ class Schedule:
         return 2 if abs_error_deg > self.threshold_small_deg else 1
 
 
+class StillDetector:
+    """"Still after moving": |q̇| < speed held for ``hold_s``, counted only once the joint has
+    moved at ≥ speed since :meth:`rearm` — an arm at rest before its muscles pull (t = 0, or
+    the moment a new target is set) has not settled anywhere yet. An arm whose drive never
+    breaks friction therefore never counts as still; the gate's |e| rule still applies to it."""
+
+    def __init__(self, speed_rad_s: float, hold_s: float):
+        self.speed, self.hold = speed_rad_s, hold_s
+        self.rearm()
+
+    def rearm(self) -> None:
+        self.moved = False
+        self.still_since: float | None = None
+
+    def update(self, velocity: float, time: float) -> bool:
+        """Whether the joint, at ``velocity`` (rad/s) at ``time`` (s), has been still long enough."""
+        if abs(velocity) >= self.speed:
+            self.moved, self.still_since = True, None
+            return False
+        if not self.moved:
+            return False
+        if self.still_since is None:
+            self.still_since = time
+        return time - self.still_since >= self.hold
+
+
+class PidGate:
+    """Whether the PID acts, by ``Schedule.gate_mode`` (module docstring); watches the joint on
+    every step, also while a scheme has not handed over to the PID yet."""
+
+    def __init__(self, schedule: Schedule):
+        self.mode, self.gate_deg = schedule.gate_mode, schedule.gate_deg
+        self.still = StillDetector(schedule.still_rad_s, schedule.still_time_s)
+        self.rearm()
+
+    def rearm(self) -> None:
+        """A new step: shut until the arm approaches its steady state again (ungated: open)."""
+        self.still.rearm()
+        self.open = self.mode == UNGATED
+
+    def update(self, error_rad: float, velocity: float, time: float) -> bool:
+        still = self.still.update(velocity, time)
+        near = abs(math.degrees(error_rad)) <= self.gate_deg
+        if self.mode == ERROR_ONLY:
+            self.open = near
+        elif self.mode == SETTLE:
+            self.open = self.open or near or still
+        return self.open
+
+
 class GainScheduledPid:
     """The correction G·(P + I + D) added to a feedforward activation; stateful (integrator)."""
 
     def __init__(self, schedule: Schedule, feedforward: float):
         self.schedule = schedule
+        self.gate = PidGate(schedule)
         self.set_feedforward(feedforward)
         self.reset()
 
@@ -79,34 +143,37 @@ class GainScheduledPid:
 
     def reset(self) -> None:
         self.integral = 0.0  # activation; accumulates G·Ki·e·dt so a band switch does not jump
-        self.p = self.d = 0.0
+        self.p = self.d = self.output = 0.0
         self.band = 0
-        self.gate_open = False
+        self.gate.rearm()
 
     def update(self, error_rad: float, error_rate: float, dt: float) -> float:
-        """Correction (activation) for error e (rad) and its rate ė (rad/s) over the last dt (s)."""
+        """Correction (activation) for error e (rad) and its rate ė (rad/s) over the last dt (s),
+        if the gate (updated before, see :meth:`PidGate.update`) is open; else 0."""
         s = self.schedule
-        abs_deg = abs(math.degrees(error_rad))
-        self.gate_open = abs_deg <= s.gate_deg
-        if not self.gate_open:
-            self.band, self.p, self.d = 0, 0.0, 0.0
+        if not self.gate.open:
+            self.band, self.p, self.d, self.output = 0, 0.0, 0.0, 0.0
             return 0.0
-        self.band = s.band(abs_deg)
+        self.band = s.band(abs(math.degrees(error_rad)))
         g = s.gains[self.band - 1]
         e_u = error_rad * s.error_units_per_rad
         self.p = s.global_gain * g.kp * e_u
         self.d = s.global_gain * g.kd * error_rate * s.error_units_per_rad
         lo, hi = self.i_bounds
         self.integral = min(hi, max(lo, self.integral + s.global_gain * g.ki * e_u * dt))
-        return self.p + self.integral + self.d
+        self.output = self.p + self.integral + self.d
+        return self.output
 
     def signals(self) -> dict[str, float]:
+        """band: 1–3 while the PID acts, 0 when not; gate_open: the gate's state (a scheme may not
+        use the PID yet); pid: the correction added to the flexor this step (before clipping)."""
         return {
             "band": float(self.band),
-            "gate_open": float(self.gate_open),
+            "gate_open": float(self.gate.open),
             "p": self.p,
             "i": self.integral,
             "d": self.d,
+            "pid": self.output,
         }
 
 
@@ -140,12 +207,20 @@ class GscMixin:
         self.pid = GainScheduledPid(self.schedule, self.feedforward[0])
         self.clock = PidClock(self.target)
 
+    def observe(self, snap) -> tuple[float, float, float]:
+        """Error (rad), error rate (rad/s) and dt (s) of this step; the gate watches the joint."""
+        e, e_dot, dt = self.clock(snap)
+        self.pid.gate.update(e, snap.velocity, snap.time)
+        return e, e_dot, dt
+
     def set_target(self, target_deg):
-        """New feedforward for the new target; the integrator keeps what it has learnt of the
-        model's error, so a slowly moving target is tracked without restarting it."""
+        """New feedforward for the new target, and the gate re-armed: EPC drives the new step.
+        The integrator keeps what it has learnt of the model's error (held while the gate is
+        shut), so it starts from there once the arm settles again."""
         super().set_target(target_deg)
         self.clock.target = self.target
         self.pid.set_feedforward(self.feedforward[0])
+        self.pid.gate.rearm()
 
     def signals(self):
         return {**super().signals(), **self.pid.signals()}
@@ -156,9 +231,9 @@ class EpcGscController(GscMixin, EpcController):
 
     name = "epc-gsc"
     groups = ("activation", "model_error", "gsc")
-    summary = "EPC + gain-scheduled PID (Table 1), gated near steady state"
+    summary = "EPC + gain-scheduled PID (Table 1), engaged once the arm settles or is near the target"
 
     def compute(self, snap):
-        e, e_dot, dt = self.clock(snap)
+        e, e_dot, dt = self.observe(snap)
         a_star, a_ant = self.feedforward
         return clip_activation(a_star + self.pid.update(e, e_dot, dt)), a_ant

@@ -1,7 +1,9 @@
 """The paper's two segmented FEPC→GSC schemes (Fig. 12), which avoid running both at once.
 
 Signal ``segment``: 0 while FEPC alone runs, 1 once the scheme has switched (it never switches
-back). ``switch_time`` is when it switched (NaN before).
+back until a new target). ``switch_time`` is when it switched (NaN before). After the switch the
+PID acts as its gate (``gsc.gate_mode``) says; the gate watches the joint from the start of the
+step, so a scheme that switched because the joint is still finds the gate open at once.
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 import math
 
 from .fepc import FepcController
-from .gsc import GscMixin, clip_activation
+from .gsc import GscMixin, StillDetector, clip_activation
 
 
 class _Segmented(GscMixin, FepcController):
@@ -17,6 +19,7 @@ class _Segmented(GscMixin, FepcController):
 
     def reset(self, values, model_path=None):
         super().reset(values, model_path)
+        self.still = StillDetector(math.radians(values["scheme.still_deg_s"]), values["scheme.still_time_s"])
         self.segment = 0
         self.switch_time = math.nan
 
@@ -24,6 +27,7 @@ class _Segmented(GscMixin, FepcController):
         """A new target is a new step: back to FEPC alone until the switch condition holds."""
         super().set_target(target_deg)
         self.pid.reset()  # the PID starts over with the new step
+        self.still.rearm()
         self.segment = 0
         self.switch_time = math.nan
 
@@ -40,19 +44,21 @@ class _Segmented(GscMixin, FepcController):
 
 
 class FepcFreezeGsc(_Segmented):
-    """Scheme 1 (Fig. 12 red): FEPC until |e| < e_fix, then the fiber length is frozen at its
-    equilibrium value — the output returns to a* — and gated GSC corrects what is left."""
+    """Scheme 1 (Fig. 12 red): FEPC until |e| < e_fix — or, if the error never gets there (a
+    model error FEPC cannot remove), until the joint has been still — then the fiber length is
+    frozen at its equilibrium value, the output returns to a*, and gated GSC corrects what is left."""
 
     name = "fepc-freeze-gsc"
-    summary = "scheme 1: FEPC, then frozen length + GSC once |e| < scheme.e_fix_deg"
+    summary = "scheme 1: FEPC, then frozen length + GSC once |e| < scheme.e_fix_deg or the joint is still"
 
     def reset(self, values, model_path=None):
         super().reset(values, model_path)
         self.e_fix = math.radians(values["scheme.e_fix_deg"])
 
     def compute(self, snap):
-        e, e_dot, dt = self.clock(snap)
-        if self.segment == 0 and abs(e) < self.e_fix:
+        e, e_dot, dt = self.observe(snap)
+        still = self.still.update(snap.velocity, snap.time)
+        if self.segment == 0 and (abs(e) < self.e_fix or still):
             self.switch(snap)
         if self.segment == 0:
             return super().compute(snap)
@@ -63,32 +69,16 @@ class FepcFreezeGsc(_Segmented):
 
 class FepcThenGsc(_Segmented):
     """Scheme 2 (Fig. 12 black): FEPC until the joint is still (|q̇| < still_deg_s for
-    still_time_s), then gated GSC on top of the live FEPC."""
+    still_time_s, after it first moved), then gated GSC on top of the live FEPC."""
 
     name = "fepc-then-gsc"
     summary = "scheme 2: FEPC, plus GSC once the joint has been still"
 
-    def reset(self, values, model_path=None):
-        super().reset(values, model_path)
-        self.still_speed = math.radians(values["scheme.still_deg_s"])
-        self.still_time = values["scheme.still_time_s"]
-        self.still_since: float | None = None
-        self.moved = False
-
-    def set_target(self, target_deg):
-        super().set_target(target_deg)
-        self.still_since, self.moved = None, False
-
     def compute(self, snap):
-        e, e_dot, dt = self.clock(snap)
-        if self.segment == 0:
-            if abs(snap.velocity) >= self.still_speed:
-                self.moved, self.still_since = True, None
-            elif self.moved:  # still before the muscles have pulled is not "settled"
-                if self.still_since is None:
-                    self.still_since = snap.time
-                if snap.time - self.still_since >= self.still_time:
-                    self.switch(snap)
+        e, e_dot, dt = self.observe(snap)
+        still = self.still.update(snap.velocity, snap.time)
+        if self.segment == 0 and still:
+            self.switch(snap)
         fb = self.feedback(snap)
         u_f = self.feedforward[0] + fb[0]
         if self.segment == 1:
