@@ -13,6 +13,7 @@ from armlab.sim import ArmSim, Snapshot
 from armlab.trial import run_trial
 
 EVERY = 10  # record every 10 ms: enough for end states and switch times
+SETTLE, ERROR_ONLY, UNGATED = (float(P.GATE_MODES.index(m)) for m in ("settle", "error", "ungated"))
 
 
 def values(**kw):
@@ -161,8 +162,9 @@ def test_scheme2_switches_only_after_the_joint_is_still(scheme_runs):
     assert longer > t_switch + 0.5
 
 
-def test_gsc_bands_and_gate_follow_the_error():
-    trial = run("epc-gsc", 5.0)
+def test_error_only_gate_and_bands_follow_the_error():
+    """gsc.gate_mode error (the first reading): the PID acts only while |e| <= gate_deg."""
+    trial = run("epc-gsc", 5.0, gsc__gate_mode=ERROR_ONLY)
     # a row's signals come from the snapshot 1 ms before its angle: keep 0.3° off the thresholds
     err = np.abs(75.0 - trial.angle_deg)
     band, gate = trial.column("ctrl.band"), trial.column("ctrl.gate_open")
@@ -172,8 +174,81 @@ def test_gsc_bands_and_gate_follow_the_error():
     assert np.all(gate[far] == 0) and np.all(band[far] == 0)
     assert np.all(gate[mid] == 1) and np.all(band[mid] == 2)
     assert np.all(band[near] == 1)
-    wide = run("epc-gsc", 5.0, gsc__gate_deg=130.0)
-    assert np.any(wide.column("ctrl.band") == 3)  # ungated, the large band runs too
+    short = run("epc-gsc", 8.0, gsc__gate_mode=ERROR_ONLY, model_error__payload_kg=0.3)
+    assert not short.column("ctrl.gate_open").any()  # 20° short: the error-only gate never opens
+    assert 75.0 - short.final_angle_deg > 10.0
+    ungated = run("epc-gsc", 5.0, gsc__gate_mode=UNGATED)
+    assert np.all(ungated.column("ctrl.band")[1:] > 0)  # acting from the first step
+    assert np.any(ungated.column("ctrl.band") == 3)  # the large band runs too
+
+
+def test_settle_gate_engages_once_still_after_moving_and_stays_engaged():
+    """An unknown payload leaves EPC 20° short: the joint stops, and 0.2 s later the PID engages
+    in the large band, far outside gate_deg; it never disengages, and brings the arm in."""
+    trial = run_trial(values(model_error__payload_kg=0.3), "epc-gsc", 20.0)
+    t, gate, band = trial.time, trial.column("ctrl.gate_open"), trial.column("ctrl.band")
+    speed, err = np.degrees(np.abs(trial.column("velocity"))), 75.0 - trial.angle_deg
+    k = int(np.argmax(gate > 0))
+    assert k > 0 and np.all(gate[k:] == 1) and np.all(band[k + 1:] > 0)
+    assert err[k] > 10.0 and band[k + 1] == 3  # engaged far from the target: Table 1's large band
+    hold = P.BY_NAME["gsc.still_time_s"].default
+    before = (t >= t[k] - hold + 0.002) & (t < t[k])
+    assert np.all(speed[before] < 0.5) and np.any(speed[t < t[k] - hold] >= 0.5)
+    assert set(band[k + 1:].tolist()) == {1.0, 2.0, 3.0}
+    assert abs(err[-1]) < 0.5
+
+
+def test_arm_at_rest_before_it_moves_is_not_settled():
+    """The gate alone, fed by hand: a joint at rest from the start (t = 0, or a new target) is
+    not 'still after moving' however long it waits; once it has moved and stopped for the hold
+    time, the gate opens, and only a re-arm shuts it."""
+    from armlab.controllers.gsc import PidGate, Schedule
+
+    gate = PidGate(Schedule.from_values(values()))
+    far, slow, fast = math.radians(20.0), math.radians(0.2), math.radians(2.0)
+    t = 0.0
+
+    def feed(velocity, seconds):
+        nonlocal t
+        for _ in range(int(round(seconds / 0.001))):
+            t += 0.001
+            gate.update(far, velocity, t)
+        return gate.open
+
+    assert not feed(0.0, 1.0) and not feed(slow, 1.0)  # at rest from the start: shut
+    assert not feed(fast, 0.05)  # moving
+    assert not feed(0.0, 0.19)  # stopped, but not yet for the hold time
+    assert feed(0.0, 0.02)
+    assert feed(fast, 0.5) and feed(0.0, 0.01)  # latched while the arm moves again
+    gate.rearm()
+    assert not gate.open and not feed(0.0, 1.0)
+    assert gate.update(math.radians(4.9), 0.0, t)  # within gate_deg: open at once
+
+
+def test_set_target_rearms_the_gate_and_keeps_the_integrator():
+    v = values(model_error__payload_kg=0.3)
+    ctrl, sim = make_controller("epc-gsc"), ArmSim(plant_values(v))
+    ctrl.reset(v)
+    sim.reset(v["initial_deg"])
+    for _ in range(6000):
+        sim.step(*ctrl.compute(sim.snapshot()))
+    assert ctrl.pid.gate.open and ctrl.pid.integral > 0.0
+    learnt = ctrl.pid.integral
+    ctrl.set_target(60.0)
+    assert not ctrl.pid.gate.open and not ctrl.pid.gate.still.moved
+    assert ctrl.pid.integral == learnt
+    u = ctrl.compute(sim.snapshot())  # 15° from the new target, still: EPC's step alone
+    assert u[0] == pytest.approx(ctrl.feedforward[0], abs=1e-12) and ctrl.pid.band == 0
+
+
+def test_scheme1_hands_over_when_still_if_the_error_never_reaches_e_fix():
+    trial = run_trial(values(model_error__payload_kg=0.4), "fepc-freeze-gsc", 30.0, record_every=EVERY)
+    t_switch = trial.column("ctrl.switch_time")[-1]
+    err = 75.0 - trial.angle_deg
+    assert math.isfinite(t_switch)
+    at = int(np.searchsorted(trial.time, t_switch))
+    assert np.all(np.abs(err[: at + 1]) > P.BY_NAME["scheme.e_fix_deg"].default)
+    assert abs(err[-1]) < 0.5
 
 
 def test_predictor_knows_the_payload_but_not_the_unknown_one():
