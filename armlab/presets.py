@@ -33,6 +33,9 @@ LESS_DAMPED_WHY = (
 # k_l 0.5, k_v 4 settle into 2 % in 0.42 s with 1 % overshoot, the best settling time of a 4×6
 # grid (k_l 0–1, k_v 0–8, measured with `armlab sweep`); the reproduction shows both.
 FEPC_LESS_DAMPED: dict[str, float] = {"fepc.k_l": 0.5, "fepc.k_v": 4.0}
+# fig7-model-error: a payload the predictor does not know, large enough that EPC alone ends well
+# outside the old 5° gate (the case the error-only gate never corrected)
+UNKNOWN_PAYLOAD_KG = 0.3
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,16 @@ PRESETS: dict[str, Preset] = {
             "Fig. 7: EPC alone vs EPC+GSC to 75 deg on the less damped plant",
             dict(LESS_DAMPED),
             LESS_DAMPED_WHY + "; friction 0.1 and Table 1 gains as in the paper",
+            controller="epc-gsc",
+        ),
+        Preset(
+            "fig7-model-error",
+            "Fig. 7 with a 0.3 kg payload EPC does not know: EPC alone stops short, EPC+GSC corrects it",
+            {**LESS_DAMPED, "model_error.payload_kg": UNKNOWN_PAYLOAD_KG},
+            LESS_DAMPED_WHY + f"; the hand carries {UNKNOWN_PAYLOAD_KG:g} kg more than EPC's predictor knows"
+            " (model_error.payload_kg), so EPC alone settles about 13 deg short; the PID engages once the"
+            " arm has stopped and removes it (the last degree slowly: Table 1's small-band Ki). Compare"
+            " with --controller epc",
             controller="epc-gsc",
         ),
         Preset(

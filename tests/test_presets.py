@@ -10,7 +10,7 @@ from armlab.metrics import trial_metrics
 from armlab.presets import PRESETS, preset_values
 from armlab.trial import run_trial
 
-FIGURES = ("arm26", "fig6", "fig7", "fig8", "fig9", "fig11", "fig12")
+FIGURES = ("arm26", "fig6", "fig7", "fig7-model-error", "fig8", "fig9", "fig11", "fig12")
 
 
 def test_one_preset_per_figure_with_a_plant():
@@ -75,3 +75,17 @@ def test_preset_controllers_exist():
 
     for p in PRESETS.values():
         assert p.controller is None or p.controller in CONTROLLERS
+
+
+def test_fig7_model_error_shows_epc_short_and_epc_gsc_correcting_it():
+    """The preset's point, batched: EPC alone stops far outside the 5° gate; EPC+GSC (its
+    controller) engages there and ends far closer, nothing diverging."""
+    from armlab.batch_control import run_batch
+
+    p = PRESETS["fig7-model-error"]
+    assert p.controller == "epc-gsc" and p.values["model_error.payload_kg"] > 0
+    v = [P.resolve(preset_values(p.name))]
+    epc = run_batch(v, "epc", 20.0)["metrics"][0]
+    gsc = run_batch(v, p.controller, 20.0)["metrics"][0]
+    assert epc["steady_state_error_deg"] > 2 * P.BY_NAME["gsc.gate_deg"].default
+    assert not gsc["diverged"] and abs(gsc["steady_state_error_deg"]) < 1.0

@@ -15,6 +15,7 @@ import viser
 
 from .. import params as P
 from ..controllers import CONTROLLERS
+from ..controllers.gsc import BANDS
 from . import exchange
 from .loop import SPEED_RANGE, LabLoop, LabStatus
 from .program import PROGRAMS
@@ -325,6 +326,8 @@ def status_text(s: LabStatus) -> str:
              f"Running ×{s.speed:g}" if s.playing else "Paused")
     text = (f"**{state}** · t = {s.snapshot.time:.2f} s · angle **{math.degrees(s.snapshot.angle):.1f}°**"
             f" → target {s.target_deg:.1f}° · `{s.controller}`")
+    if s.pid_band >= 0:
+        text += f" · PID **on, {BANDS[s.pid_band - 1]}-error band**" if s.pid_band else " · PID off (EPC drives)"
     if s.pulse_active:
         text += " · push!"
     if s.playing and math.isfinite(s.achieved_speed) and s.achieved_speed < 0.95 * s.speed:

@@ -72,6 +72,7 @@ class LabStatus:
     steps: int  # physics steps since the server started
     setting: int  # increases when the controls must be resynced: preset, upload, a refused value
     version: int  # increases whenever anything above changes
+    pid_band: int = -1  # the GSC family: 0 = PID not acting, 1–3 = its Table 1 band; -1 = no PID
 
 
 @dataclass
@@ -456,6 +457,7 @@ class LabLoop:
             lag_s=max(0.0, self._pace.due(self._speed) - self.sim.time) if self._playing else 0.0,
             dropped_s=self._dropped,
             steps=self._steps, setting=self._setting, version=self._version,
+            pid_band=int(self._ctrl.signals()["band"]) if "band" in self._signal_names else -1,
         )
 
     def _fail(self, title: str, message: str, exc: BaseException) -> None:

@@ -15,6 +15,8 @@ import viser.uplot as up
 
 MAX_POINTS = 2000  # per series; longer windows are decimated
 FLEXOR, EXTENSOR, TARGET, BASELINE = "#d9480f", "#1c7ed6", "#2b2b2b", "#9e9e9e"
+PID = "#ae3ec9"  # the gain-scheduled PID: its correction, and a strip while it acts
+FLAG_SCALE, FLAG_HEIGHT = "flag", 10.0  # a flag's 1 fills the bottom tenth of its chart
 
 
 @dataclass(frozen=True)
@@ -25,6 +27,7 @@ class Curve:
     scale: float = 1.0  # multiply the recorded value (e.g. rad → deg)
     dash: tuple[float, ...] = ()
     baseline: bool = True  # overlay this column from the kept baseline
+    flag: bool = False  # a 0/1 strip along the bottom of the chart: 1 where the column is > 0
 
 
 DEG = 57.29577951308232
@@ -32,12 +35,15 @@ CHARTS: dict[str, tuple[str, tuple[Curve, ...]]] = {
     "angle": ("Elbow angle (deg)", (
         Curve("angle", "angle", "#2f9e44", DEG),
         Curve("target", "lab.target_deg", TARGET, dash=(6, 4), baseline=False),
+        # the GSC family: a shaded strip while the PID acts (band > 0); NaN gaps would cost uPlot its y axis
+        Curve("PID engaged", "ctrl.band", PID, baseline=False, flag=True),
     )),
     "drive": ("Excitation u and activation a (-)", (
         Curve("u flexor", "excitation.flexor", FLEXOR, dash=(3, 3), baseline=False),
         Curve("a flexor", "activation.flexor", FLEXOR),
         Curve("u extensor", "excitation.extensor", EXTENSOR, dash=(3, 3), baseline=False),
         Curve("a extensor", "activation.extensor", EXTENSOR),
+        Curve("PID term", "ctrl.pid", PID, baseline=False),  # added to the flexor's u (GSC family)
     )),
     "force": ("Tendon force (N)", (
         Curve("flexor", "tendon_force.flexor", FLEXOR),
@@ -58,6 +64,9 @@ def _series(curves: tuple[Curve, ...]) -> tuple[up.Series, ...]:
             out.append(up.Series(label=f"baseline {c.label}", stroke=BASELINE, width=1.5,
                                  dash=(4, 4)))
     for c in curves:
+        if c.flag:
+            out.append(up.Series(label=c.label, stroke=c.color, fill=c.color + "40", width=1, scale=FLAG_SCALE))
+            continue
         out.append(up.Series(label=c.label, stroke=c.color, width=2, **({"dash": c.dash} if c.dash else {})))
     return tuple(out)
 
@@ -79,7 +88,8 @@ class LivePlots:
             empty = tuple(np.zeros(2) for _ in range(n))
             self.handles[key] = server.gui.add_uplot(
                 data=empty, series=_series(curves), title=title, height=height,
-                scales={"x": up.Scale(time=False)}, legend=up.Legend(show=True, live=False),
+                scales={"x": up.Scale(time=False), FLAG_SCALE: up.Scale(auto=False, range=(0.0, FLAG_HEIGHT))},
+                legend=up.Legend(show=True, live=False),
             )
 
     def show(self, columns: list[str], rows: np.ndarray, baseline: dict[str, np.ndarray] | None) -> None:
@@ -91,10 +101,18 @@ class LivePlots:
         col = {c: i for i, c in enumerate(columns)}
         x = rows[:, col["time"]]
         for key, (_, curves) in CHARTS.items():
-            live = {c: rows[:, col[c.column]] * c.scale if c.column in col else np.zeros_like(x) for c in curves}
+            live = {c: self._live(c, rows, col, x) for c in curves}
             data = [x] + [self._baseline(baseline, c, x, live[c]) for c in curves if c.baseline]
             data += [live[c] for c in curves]
             self.handles[key].data = tuple(np.ascontiguousarray(d, dtype=np.float64) for d in data)
+
+    @staticmethod
+    def _live(c: Curve, rows: np.ndarray, col: dict[str, int], x: np.ndarray) -> np.ndarray:
+        """A curve's y from the record; zeros for a column this controller does not record."""
+        if c.column not in col:
+            return np.zeros_like(x)
+        y = rows[:, col[c.column]]
+        return (y > 0).astype(float) if c.flag else y * c.scale
 
     def curve(self, chart: str, label: str) -> np.ndarray:
         """The y data a chart shows now for the series labelled ``label`` (for tests, bench)."""
