@@ -165,8 +165,10 @@ def check_value(name: str, value: object) -> float:
         raise ParamError(f"unknown parameter '{name}' (see `armlab params`)")
     if isinstance(value, bool) or not isinstance(value, (int, float, str)):
         raise ParamError(f"{name}: expected a number in {p.range_text} {p.unit}, got {type(value).__name__}")
-    if p.choices and isinstance(value, str) and value.strip() in p.choices:
-        return float(p.choices.index(value.strip()))
+    if p.choices and isinstance(value, str) and not _is_number(value):
+        if value.strip() in p.choices:
+            return float(p.choices.index(value.strip()))
+        raise ParamError(f"{name}: '{value}' is not one of {p.range_text}")
     try:
         v = float(value)
     except ValueError:
@@ -176,6 +178,14 @@ def check_value(name: str, value: object) -> float:
     if p.choices and v != int(v):
         raise ParamError(f"{name}={value} is not one of {p.range_text}")
     return v
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def parse_assignment(text: str) -> tuple[str, float]:

@@ -121,3 +121,15 @@ def test_preset_brings_its_controller_unless_one_is_given(capsys):
     assert json.loads(capsys.readouterr().out)["controller"] == "epc"
     assert main(["run", "--preset", "fig99", "--duration", "0.2"]) == 2
     assert "fig99" in capsys.readouterr().err
+
+
+def test_a_choice_parameter_takes_its_index_or_its_name_and_nothing_between():
+    p = P.BY_NAME["gsc.gate_mode"]
+    assert p.choices == P.GATE_MODES and (p.lo, p.hi, p.step) == (0.0, len(p.choices) - 1.0, 1.0)
+    assert P.check_value("gsc.gate_mode", "ungated") == 2.0 == P.check_value("gsc.gate_mode", "2")
+    assert p.choice(P.check_value("gsc.gate_mode", "error")) == "error"
+    for bad in ("1.5", "foo", 3):
+        with pytest.raises(P.ParamError, match="gsc.gate_mode") as exc:
+            P.check_value("gsc.gate_mode", bad)
+        assert "\n" not in str(exc.value)
+    assert "0=settle, 1=error, 2=ungated" in P.table()

@@ -234,3 +234,34 @@ def test_no_parameter_value_ends_the_loop():
         assert loop.wait_for(lambda s: s.playing and not s.diverged and s.snapshot.time > 0.2, 20)
     finally:
         loop.stop()
+
+
+def test_the_lab_shows_when_the_pid_acts_and_what_it_adds(app):
+    """Status line, the angle plot's strip and the PID term: off while EPC drives the rise, on
+    (and in which band) once the gate opens; nothing of it for a controller without a PID."""
+    from armlab.lab.gui import status_text
+    from armlab.presets import PRESETS
+
+    loop = app.loop
+    loop.run_trial(0.5)
+    assert loop.wait_for(lambda s: s.whole_run and not s.trial_running, 30)
+    assert loop.status().pid_band == -1 and "PID" not in status_text(loop.status())
+    assert _wait(lambda: len(app.plots.curve("angle", "PID engaged")) > 10)
+    assert not app.plots.curve("angle", "PID engaged").any() and not app.plots.curve("drive", "PID term").any()
+
+    p = PRESETS["fig7-model-error"]
+    loop.set_params(dict(p.values), p.controller)
+    loop.run_trial(0.2)  # still rising: EPC alone
+    assert loop.wait_for(lambda s: s.whole_run and not s.trial_running and s.controller == "epc-gsc", 30)
+    assert loop.status().pid_band == 0 and "PID off" in status_text(loop.status())
+    loop.run_trial(4.0)
+    assert loop.wait_for(lambda s: s.whole_run and not s.trial_running and s.snapshot.time > 3.9, 30)
+    s = loop.status()
+    assert s.pid_band in (1, 2, 3) and "PID **on, " in status_text(s)
+    columns, rows = loop.run_table()
+    band, pid = rows[:, columns.index("ctrl.band")], rows[:, columns.index("ctrl.pid")]
+    assert _wait(lambda: len(app.plots.curve("angle", "PID engaged")) == len(band))  # the whole trial
+    flag = app.plots.curve("angle", "PID engaged")
+    assert flag[0] == 0.0 and set(flag.tolist()) == {0.0, 1.0}
+    assert len(flag) == len(band) and (flag == (band > 0)).all()
+    assert app.plots.curve("drive", "PID term") == pytest.approx(pid) and pid[-1] != 0.0

@@ -171,7 +171,8 @@ class LabControls:
         value = self.shown.get(p.name, p.default)
         h = self.server.gui.add_slider(
             param_label(p), min=p.lo, max=p.hi, step=step, initial_value=value,
-            marks=((p.lo, f"{p.lo:g}"), (p.hi, f"{p.hi:g}")),
+            # a choice's stops are named (gate mode: settle, error, ungated)
+            marks=tuple(enumerate(p.choices)) if p.choices else ((p.lo, f"{p.lo:g}"), (p.hi, f"{p.hi:g}")),
             hint=f"{p.name}: {p.description}. Range {p.range_text} {p.unit}.",
         )
         h.on_update(lambda e, name=p.name: self._on_param(e, name))
