@@ -27,14 +27,16 @@ HOLDS, PARTLY, FAILS = "holds", "partly", "does not hold"
 PAYLOAD_ERROR_KG = 0.2  # model errors of C2: a payload EPC doesn't know, strength overestimated
 STRENGTH_ERROR_PCT = 10.0
 D_SWEEP = (0.0002, 0.0085, 0.02)  # paper Fig. 9 (0.0085 is Table 1)
-UNGATED_DEG = 130.0  # a gate as wide as the joint range: never shut
+GATES = {"settle gate": "settle", "error-only gate (5°)": "error", "ungated": "ungated"}  # C4, gsc.gate_mode
+WITHIN_DEG = 0.5  # C2/C3: time to within this of the target (the absolute settling band, DESIGN §4)
 STILL_SPEED_DEG_S = 0.5  # "motion has ended" once |q̇| stays below this
 TAIL_S = 5.0  # window for "still fluctuating at the end"
 UNSTABLE_P2P_DEG = 0.5  # peak-to-peak over the tail that counts as not settled
 SHEET_FORCE_N = 120.0  # paper Fig. 5b
 # simulated seconds per claim: long enough for the slow small-band integrator (C3, C4, C7) and
 # for "unstable over long runs" (C5)
-DURATION_S = {"C1": 10.0, "C2": 15.0, "C3": 30.0, "C4": 30.0, "C5": 30.0, "C6": 10.0, "C7": 30.0}
+# C2 and C3 share their runs (same duration); 40 s lets the PID remove a model error (issue 11)
+DURATION_S = {"C1": 10.0, "C2": 40.0, "C3": 40.0, "C4": 30.0, "C5": 30.0, "C6": 10.0, "C7": 30.0}
 
 
 @dataclass(frozen=True)
@@ -132,21 +134,37 @@ class Reproduction:
             why += f"; without friction the swing still dies out by itself by {t0:.1f} s (muscle damping), it is not sustained"
         return Row("C1", preset, numbers, verdict, why), Panel(preset, {"friction 0": free, "friction 0.1": fric})
 
-    # C2 -------------------------------------------------------------------------------------
-    def c2(self, preset: str) -> tuple[Row, Panel]:
-        runs = {
-            "exact model": self.run("epc", self.plant(preset), DURATION_S["C2"]),
-            f"+{PAYLOAD_ERROR_KG} kg unknown": self.run(
-                "epc", self.plant(preset, **{"model_error.payload_kg": PAYLOAD_ERROR_KG}), DURATION_S["C2"]),
-            f"strength +{STRENGTH_ERROR_PCT:g}%": self.run(
-                "epc", self.plant(preset, **{"model_error.strength_pct": STRENGTH_ERROR_PCT}), DURATION_S["C2"]),
+    # C2, C3 -------------------------------------------------------------------------------------
+    def model_errors(self, preset: str) -> dict[str, dict[str, float]]:
+        """The plants of C2/C3 by label: the exact model, a payload EPC doesn't know, strength overestimated."""
+        return {
+            "exact model": self.plant(preset),
+            f"+{PAYLOAD_ERROR_KG:g} kg unknown": self.plant(preset, **{"model_error.payload_kg": PAYLOAD_ERROR_KG}),
+            f"strength +{STRENGTH_ERROR_PCT:g}%": self.plant(
+                preset, **{"model_error.strength_pct": STRENGTH_ERROR_PCT}),
         }
+
+    def under_errors(self, controller: str, preset: str, claim: str) -> dict[str, Trial]:
+        return {label: self.run(controller, v, DURATION_S[claim]) for label, v in self.model_errors(preset).items()}
+
+    @staticmethod
+    def error_and_time(runs: dict[str, Trial]) -> str:
+        """'label e° (within 0.5° from t s)' per run: final error = DESIGN §4 steady-state error."""
+        parts = []
+        for label, tr in runs.items():
+            t = time_within(tr, WITHIN_DEG)
+            when = f"from {s(t, ' s')}" if t is not None else "never"
+            parts.append(f"{label} {s(info(tr)['steady_state_error_deg'], '°')} (within {WITHIN_DEG:g}° {when})")
+        return "; ".join(parts)
+
+    def c2(self, preset: str) -> tuple[Row, Panel]:
+        runs = self.under_errors("epc", preset, "C2")
+        gsc = self.under_errors("epc-gsc", preset, "C2")
         e = [info(t)["steady_state_error_deg"] for t in runs.values()]
         step = all(excitation_is_step(t) for t in runs.values())
         creep = creep_deg_s(runs["exact model"])
-        numbers = (f"excitation a step: {'yes' if step else 'no'}; steady error exact / payload / strength: "
-                   f"{s(e[0], '°')} / {s(e[1], '°')} / {s(e[2], '°')}; exact model still creeping "
-                   f"{s(creep, '°/s', 2)} at the end")
+        numbers = (f"excitation a step: {'yes' if step else 'no'}; EPC: {self.error_and_time(runs)}; exact model "
+                   f"still creeping {s(creep, '°/s', 2)} at the end. EPC+GSC, same plants: {self.error_and_time(gsc)}")
         grows = abs(e[1]) > abs(e[0]) and abs(e[2]) > abs(e[0])
         if step and abs(e[0]) > 0.1 and grows:
             verdict, why = HOLDS, ("even the exact model leaves an error (the friction dead band, 0.1 N·m over "
@@ -156,45 +174,62 @@ class Reproduction:
             verdict, why = PARTLY, "model errors show up one-to-one, but the exact model lands on the target"
         else:
             verdict, why = FAILS, "the steady error does not follow the model's accuracy"
-        return Row("C2", preset, numbers, verdict, why), Panel(preset, runs)
+        return Row("C2", preset, numbers, verdict, why), Panel(preset, {f"EPC, {k}": t for k, t in runs.items()})
 
-    # C3 -------------------------------------------------------------------------------------
     def c3(self, preset: str) -> tuple[Row, Panel]:
-        epc = self.run("epc", self.plant(preset), DURATION_S["C3"])
-        gsc = self.run("epc-gsc", self.plant(preset), DURATION_S["C3"])
-        e_epc, e_gsc = err_deg(epc)[-1], err_deg(gsc)[-1]
-        t01 = time_within(gsc, 0.1)
-        numbers = (f"final error EPC {s(e_epc, '°')}, EPC+GSC {s(e_gsc, '°')}; EPC+GSC within 0.1° "
-                   f"from {s(t01, ' s')} of {gsc.time[-1]:.0f} s")
-        if not gsc.diverged and abs(e_gsc) < 0.1:
-            verdict, why = HOLDS, "the gated PID's integrator removes what EPC leaves, slowly (small-band Ki is 0.024/rad·s)"
-        elif not gsc.diverged and abs(e_gsc) < abs(e_epc):
-            verdict, why = PARTLY, "GSC reduces EPC's error but has not reached 0.1° in this run"
+        epc = self.under_errors("epc", preset, "C3")
+        gsc = self.under_errors("epc-gsc", preset, "C3")
+        e_epc = [abs(info(t)["steady_state_error_deg"]) for t in epc.values()]
+        e_gsc = [abs(info(t)["steady_state_error_deg"]) for t in gsc.values()]
+        ok = [not t.diverged for t in gsc.values()]
+        numbers = (f"EPC+GSC: {self.error_and_time(gsc)}; EPC alone: "
+                   + ", ".join(f"{k} {s(x, '°')}" for k, x in zip(epc, e_epc)) + f" ({gsc['exact model'].time[-1]:.0f} s runs)")
+        if all(ok) and e_gsc[0] < 0.1 and all(x < WITHIN_DEG for x in e_gsc[1:]):
+            verdict, why = HOLDS, ("the PID engages once the arm has stopped (or is within 5°) and its integrator removes "
+                                   "what EPC's model leaves, the last degree slowly (small-band Ki is 0.024/rad·s)")
+        elif all(ok) and all(g < p for g, p in zip(e_gsc, e_epc)):
+            verdict, why = PARTLY, f"GSC reduces EPC's error in every case but has not reached {WITHIN_DEG:g}° (0.1° exact) in this run"
         else:
             verdict, why = FAILS, "GSC does not bring the arm closer than EPC alone"
-        return Row("C3", preset, numbers, verdict, why), Panel(preset, {"EPC": epc, "EPC+GSC": gsc})
+        runs = {"EPC, exact model": epc["exact model"], **{f"EPC+GSC, {k}": t for k, t in gsc.items()}}
+        return Row("C3", preset, numbers, verdict, why), Panel(preset, runs)
 
     # C4 -------------------------------------------------------------------------------------
     def c4(self, preset: str) -> tuple[Row, Panel]:
         epc = self.run("epc", self.plant(preset), DURATION_S["C4"])
-        gated = self.run("epc-gsc", self.plant(preset), DURATION_S["C4"])
-        ungated = self.run("epc-gsc", self.plant(preset, **{"gsc.gate_deg": UNGATED_DEG}), DURATION_S["C4"])
-        ie, ig, iu = info(epc), info(gated), info(ungated)
-        eg, eu, e0 = (abs(i["steady_state_error_deg"]) for i in (ig, iu, ie))
+        runs = {label: self.run("epc-gsc", self.plant(preset, **{"gsc.gate_mode": P.GATE_MODES.index(mode)}),
+                                DURATION_S["C4"]) for label, mode in GATES.items()}
+        loaded = {label: self.run("epc-gsc", self.plant(preset, **{"gsc.gate_mode": P.GATE_MODES.index(mode),
+                                                                      "model_error.payload_kg": PAYLOAD_ERROR_KG}),
+                                  DURATION_S["C4"]) for label, mode in GATES.items()}
+        settle, error_only, ungated = (info(t) for t in runs.values())
+        es, ee, eu, e0 = (abs(i["steady_state_error_deg"]) for i in (settle, error_only, ungated, info(epc)))
+        loaded_e = {k: abs(info(t)["steady_state_error_deg"]) for k, t in loaded.items()}
         ratio = eu / e0 if e0 > 0 else math.nan
-        numbers = (f"steady |error| gated {s(eg, '°')}, ungated {s(eu, '°')} (EPC alone {s(e0, '°')}, "
-                   f"ungated/EPC = {s(ratio, '', 2)}, paper ≈ 0.67); overshoot gated "
-                   f"{s(ig['overshoot_pct'], '%')}, ungated {s(iu['overshoot_pct'], '%')}")
-        if ungated.diverged:
-            verdict, why = HOLDS, f"ungated, the large-error band winds up from 75° away and the arm leaves its range ({ungated.message})"
-        elif eg < eu:
+        numbers = (f"exact model, steady |error| / overshoot: settle gate {s(es, '°')} / {s(settle['overshoot_pct'], '%')}, "
+                   f"error-only gate {s(ee, '°')} / {s(error_only['overshoot_pct'], '%')}, ungated {s(eu, '°')} / "
+                   f"{s(ungated['overshoot_pct'], '%')} (EPC alone {s(e0, '°')}, ungated/EPC = {s(ratio, '', 2)}, "
+                   f"paper ≈ 0.67); with +{PAYLOAD_ERROR_KG:g} kg unknown: "
+                   + ", ".join(f"{k} {s(x, '°')}" for k, x in loaded_e.items()))
+        gated_best = min(es, ee)
+        if runs["ungated"].diverged:
+            verdict, why = HOLDS, ("ungated, the large-error band winds up from 75° away and the arm leaves its range "
+                                   f"({runs['ungated'].message})")
+        elif gated_best < eu:
             verdict, why = HOLDS, "ungated, the integrator winds up during the rise and the overshoot sticks in friction"
         else:
-            verdict, why = FAILS, "the ungated PID ends as close as the gated one"
-        if not ungated.diverged and not (0.4 < ratio < 0.9):
+            verdict, why = FAILS, "the ungated PID ends as close as the gated ones"
+        if not runs["ungated"].diverged and not (0.4 < ratio < 0.9):
             verdict = PARTLY if verdict == HOLDS else verdict
             why += f"; but ungated cuts EPC's error to {ratio:.2f} of it, not to the paper's 2/3"
-        return Row("C4", preset, numbers, verdict, why), Panel(preset, {"EPC": epc, "gated (5°)": gated, "ungated": ungated})
+        if es > ee + 0.05:
+            why += ("; the settle gate ends farther than the error-only one here: it latches as the arm passes "
+                    "within 5° mid-rise and its integrator winds up through the overshoot the error-only gate sits out")
+        short = loaded_e["error-only gate (5°)"]
+        if short > 5.0 and loaded_e["settle gate"] < 1.0:
+            why += (f"; under the unknown payload the error-only gate never opens ({short:.1f}° left) while the "
+                    "settle gate, engaging once the arm has stopped, corrects it")
+        return Row("C4", preset, numbers, verdict, why), Panel(preset, {"EPC": epc, **runs})
 
     # C5 -------------------------------------------------------------------------------------
     def c5(self, preset: str) -> tuple[Row, Panel]:

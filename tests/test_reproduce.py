@@ -68,3 +68,31 @@ def test_cli_registers_reproduce(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert all(c in printed for c in CLAIMS)
     assert (tmp_path / "report.md").exists() and not (tmp_path / "C1.png").exists()
+
+
+def test_c2_c3_report_epc_and_epc_gsc_under_model_errors_and_c4_every_gate(out):
+    _, rows = out
+    for r in rows:
+        if r.claim in ("C2", "C3"):
+            for what in ("EPC+GSC", "EPC", "exact model", "kg unknown", "strength +", "within 0.5°"):
+                assert what in r.numbers, (r.claim, r.preset, what)
+        if r.claim == "C4":
+            for gate in ("settle gate", "error-only gate", "ungated", "kg unknown"):
+                assert gate in r.numbers, (r.preset, gate)
+
+
+def test_the_c4_gates_are_the_gate_modes_they_are_named_after():
+    """C4's runs differ in gsc.gate_mode only, one per mode, and the error-only gate leaves an
+    unknown payload uncorrected where the settle gate does not (a short run is enough to see it)."""
+    from armlab import params as P
+    from armlab.reproduce import GATES, PAYLOAD_ERROR_KG, Reproduction
+
+    assert sorted(GATES.values()) == sorted(P.GATE_MODES)
+    rep = Reproduction(quick=True)
+    row, panel = rep.c4("arm26")
+    modes = {label: tr.values["gsc.gate_mode"] for label, tr in panel.runs.items() if label != "EPC"}
+    assert modes == {label: float(P.GATE_MODES.index(m)) for label, m in GATES.items()}
+    loaded = {m: rep.run("epc-gsc", rep.plant("arm26", **{"gsc.gate_mode": P.GATE_MODES.index(m),
+                                                            "model_error.payload_kg": PAYLOAD_ERROR_KG}), 30.0)
+              for m in ("settle", "error")}
+    assert 75.0 - loaded["error"].final_angle_deg > 10.0 > 2.0 > abs(75.0 - loaded["settle"].final_angle_deg)
