@@ -82,9 +82,10 @@ PRESETS: dict[str, Preset] = {
         ),
         Preset(
             "fig8",
-            "Fig. 8: GSC gated near steady state (gate 5 deg; ungated = --set gsc.gate_deg=130)",
+            "Fig. 8: GSC gated near steady state (compare --set gsc.gate_mode=error or =ungated)",
             dict(LESS_DAMPED),
-            LESS_DAMPED_WHY + "; gate 5 deg (the large-error band threshold)",
+            LESS_DAMPED_WHY + "; the default gate: the PID engages once the arm is still after moving or within"
+            " 5 deg (the large-error band threshold), until the target moves",
             controller="epc-gsc",
         ),
         Preset(
