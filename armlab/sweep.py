@@ -39,7 +39,7 @@ class Axis:
 
 
 def parse_grid(text: str) -> Axis:
-    """'NAME=START:STOP:N' → N evenly spaced values from START to STOP, both validated."""
+    """'NAME=START:STOP:N' → N evenly spaced values from START to STOP, all validated."""
     name, sep, spec = text.partition("=")
     parts = spec.split(":")
     if not sep or len(parts) != 3:
@@ -52,7 +52,8 @@ def parse_grid(text: str) -> Axis:
         n = 0
     if n < 1:
         raise P.ParamError(f"--grid {name}: N must be a whole number ≥ 1, got '{parts[2]}'")
-    return Axis(name, tuple(float(x) for x in np.linspace(start, stop, n)))
+    # every point checked before any runs: a choice parameter takes whole numbers only
+    return Axis(name, tuple(P.check_value(name, float(x)) for x in np.linspace(start, stop, n)))
 
 
 def grid_points(axes: list[Axis]) -> list[tuple[float, ...]]:

@@ -41,10 +41,12 @@ def base():
 def test_parse_grid_and_its_errors():
     axis = parse_grid("target_deg=30:90:4")
     assert axis.name == "target_deg" and axis.values == (30.0, 50.0, 70.0, 90.0)
+    assert parse_grid("gsc.gate_mode=0:2:3").values == (0.0, 1.0, 2.0)  # a choice: every mode
     for bad, msg in [("target_deg=30:90", "expected NAME=START:STOP:N"),
                      ("nope=0:1:3", "unknown parameter 'nope'"),
                      ("target_deg=30:900:3", "outside the allowed range [0, 130]"),
-                     ("target_deg=30:90:x", "N must be a whole number")]:
+                     ("target_deg=30:90:x", "N must be a whole number"),
+                     ("gsc.gate_mode=0:2:5", "gsc.gate_mode=0.5 is not one of")]:
         with pytest.raises(P.ParamError, match=msg.replace("[", r"\[").replace("]", r"\]")):
             parse_grid(bad)
 
