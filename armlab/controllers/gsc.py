@@ -36,17 +36,17 @@ class PidGains:
 
 @dataclass(frozen=True)
 class Schedule:
-    """Table 1 as parameters: band thresholds (deg), gains per band, global gain, gate (deg)."""
+    """Table 1 as parameters: band thresholds (deg), gains per band, global gain, and the gate."""
 
     threshold_large_deg: float
     threshold_small_deg: float
     gains: tuple[PidGains, PidGains, PidGains]  # (small, medium, large)
     global_gain: float  # activation per error unit
     gate_deg: float
-    error_units_per_rad: float = 1e6  # micro-radians: the reading under which Table 1 works
-    gate_mode: int = SETTLE  # index into params.GATE_MODES
-    still_rad_s: float = math.radians(0.5)  # the gate's "still": |q̇| below this ...
-    still_time_s: float = 0.2  # ... for this long, after having moved
+    error_units_per_rad: float  # 1e6 = micro-radians: the reading under which Table 1 works
+    gate_mode: int  # index into params.GATE_MODES
+    still_rad_s: float  # the gate's "still": |q̇| below this ...
+    still_time_s: float  # ... for this long, after having moved
 
     @classmethod
     def from_values(cls, values: dict[str, float]) -> "Schedule":
