@@ -75,9 +75,9 @@ PRESETS: dict[str, Preset] = {
             "Fig. 7 with a 0.3 kg payload EPC does not know: EPC alone stops short, EPC+GSC corrects it",
             {**LESS_DAMPED, "model_error.payload_kg": UNKNOWN_PAYLOAD_KG},
             LESS_DAMPED_WHY + f"; the hand carries {UNKNOWN_PAYLOAD_KG:g} kg more than EPC's predictor knows"
-            " (model_error.payload_kg), so EPC alone settles about 13 deg short; the PID engages once the"
-            " arm has stopped and removes it (the last degree slowly: Table 1's small-band Ki). Compare"
-            " with --controller epc",
+            " (model_error.payload_kg), so EPC alone settles 16 deg short; the PID engages once the arm"
+            " has stopped and removes it, the last degree slowly (Table 1's small-band Ki: within 0.5 deg"
+            " after 23 s). Compare with --controller epc",
             controller="epc-gsc",
         ),
         Preset(
