@@ -260,7 +260,9 @@ def test_the_lab_shows_when_the_pid_acts_and_what_it_adds(app):
     assert s.pid_band in (1, 2, 3) and "PID **on, " in status_text(s)
     columns, rows = loop.run_table()
     band, pid = rows[:, columns.index("ctrl.band")], rows[:, columns.index("ctrl.pid")]
-    assert _wait(lambda: len(app.plots.curve("angle", "PID engaged")) == len(band))  # the whole trial
+    # the whole trial, in both charts (the pump assigns one chart after the other)
+    assert _wait(lambda: len(app.plots.curve("angle", "PID engaged")) == len(band)
+                 and len(app.plots.curve("drive", "PID term")) == len(pid))
     flag = app.plots.curve("angle", "PID engaged")
     assert flag[0] == 0.0 and set(flag.tolist()) == {0.0, 1.0}
     assert len(flag) == len(band) and (flag == (band > 0)).all()
