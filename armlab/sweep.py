@@ -81,7 +81,8 @@ def parse_grid(text: str) -> Axis:
         raise P.ParamError(f"--grid {name}: log spacing needs START and STOP above 0, got {start:g} and {stop:g}")
     spaced = np.geomspace(start, stop, n) if log else np.linspace(start, stop, n)
     spaced[0], spaced[-1] = start, stop  # exactly the given ends, not a rounded exp(log(x))
-    return Axis(name, tuple(float(x) for x in spaced))
+    # every point checked before any runs: a choice parameter takes whole numbers only
+    return Axis(name, tuple(P.check_value(name, float(x)) for x in spaced))
 
 
 def grid_size(axes: list[Axis]) -> int:
