@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from .controllers import CONTROLLERS
 from .plant import load_model
 from .progress import add_progress_flag, progress_bar
 from .sim import CONTROL_PERIOD_S, physics_substeps
+
+if TYPE_CHECKING:
+    from .trial import Trial
 
 FINE_FACTOR = 20  # the fine-step run's physics step is the model's over this
 # What "agrees with its fine-step limit" means (issue 10)
@@ -83,6 +87,20 @@ def compare_to_fine_step(cases: list[tuple[str, dict[str, float]]], controller: 
             metrics=_pick(coarse["metrics"][i]), fine_metrics=_pick(fine["metrics"][i]),
             diverged=(bool(coarse["diverged"][i]), bool(fine["diverged"][i])),
         ))
+    return out
+
+
+def compare_trials(runs: list[tuple[str, "Trial"]], duration_s: float,
+                   model_path: str | Path | None = None) -> list[Convergence]:
+    """:func:`compare_to_fine_step` for finished trials, labelled; grouped by controller."""
+    by_controller: dict[str, list[int]] = {}
+    for i, (_, trial) in enumerate(runs):
+        by_controller.setdefault(trial.controller, []).append(i)
+    out: list = [None] * len(runs)
+    for controller, idx in by_controller.items():
+        cases = [(runs[i][0], runs[i][1].values) for i in idx]
+        for i, row in zip(idx, compare_to_fine_step(cases, controller, duration_s, model_path)):
+            out[i] = row
     return out
 
 

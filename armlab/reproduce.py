@@ -368,8 +368,30 @@ def write_traces(path: Path, panels: list[Panel]) -> None:
                                 *(f"{x:.6f}" for x in row[2:])])
 
 
+def convergence_section(checks: dict[str, list]) -> list[str]:
+    """Markdown: every run behind each claim at the default step and at a 20× smaller one."""
+    from .convergence import FINE_FACTOR, MAX_ANGLE_DIFF_DEG
+
+    lines = ["## Convergence", "",
+             f"Every run above again with a {FINE_FACTOR}× smaller physics step (0.05 ms; the controllers at "
+             "1 kHz in both, `armlab converge` for any preset): the largest angle difference at any 1 ms row, "
+             f"and the main metrics at 1 ms / at 0.05 ms. Tolerance: {MAX_ANGLE_DIFF_DEG}° at every instant, "
+             "2 points of overshoot, 3 % of rise and settling time.", "",
+             "| claim | run | controller | max angle diff (deg) | overshoot % | settling s (2 %) | steady error deg | verdict |",
+             "|---|---|---|---|---|---|---|---|"]
+    fmt = lambda x: "—" if x is None else f"{x:.3g}"
+    for claim, rows in checks.items():
+        for r in rows:
+            m, f = r.metrics, r.fine_metrics
+            cells = [f"{fmt(m[k])} / {fmt(f[k])}" for k in ("overshoot_pct", "settling_time_s", "steady_state_error_deg")]
+            verdict = "converged" if not r.failures() else "; ".join(r.failures())
+            lines.append(f"| {claim} | {r.label} | {r.controller} | {r.max_angle_diff_deg:.3f} at {r.at_time_s:.2f} s | "
+                         + " | ".join(cells) + f" | {verdict} |")
+    return lines + [""]
+
+
 def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: float, quick: bool,
-                 scale: float = 1.0) -> Path:
+                 scale: float = 1.0, convergence: dict[str, list] | None = None) -> Path:
     lines = [
         "# armlab reproduction of the paper's claims",
         "",
@@ -394,6 +416,8 @@ def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: fl
         "",
     ]
     lines += [f"- **{p.name}**: {p.summary}. {p.why}." for p in PRESETS.values()]
+    if convergence:
+        lines += ["", *convergence_section(convergence)]
     lines += ["", "## Figures", ""]
     for claim, png in figures.items():
         lines += [f"- {claim}: ![{claim}]({png}) (traces: `{claim}.csv`)"]
@@ -405,16 +429,19 @@ def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: fl
 
 
 def reproduce(out: str | Path = "reproduction", quick: bool = False, figures: bool = True,
-              progress: bool | None = None) -> list[Row]:
+              progress: bool | None = None, convergence: bool = False) -> list[Row]:
     """Run every claim, write report.md, a PNG and a CSV per claim into ``out``; return the rows.
 
-    ``progress``: a bar over the claims on stderr (None: when it is a terminal)."""
+    ``progress``: a bar over the claims on stderr (None: when it is a terminal).
+    ``convergence``: also run every claim's runs at a 20× smaller step, for the report's table
+    (several minutes: the fine runs are 20× the work)."""
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rep = Reproduction(quick=quick)
     rows: list[Row] = []
     pngs: dict[str, str] = {}
+    checks: dict[str, list] = {}
     with progress_bar(N_CLAIMS, "reproduce", progress, unit="claims") as advance:
         for claim, title, claim_rows, panels in rep.claims():
             rows += claim_rows
@@ -422,19 +449,39 @@ def reproduce(out: str | Path = "reproduction", quick: bool = False, figures: bo
                 write_sheet_csv(out / f"{claim}.csv", panels)
             else:
                 write_traces(out / f"{claim}.csv", panels)
+                checks[claim] = [(f"{p.preset}: {label}", tr) for p in panels for label, tr in p.runs.items()]
             if figures:
                 from .figures import plot_claim
 
                 pngs[claim] = plot_claim(out / f"{claim}.png", claim, title, panels).name
             advance(1)
-    write_report(out, rows, pngs, time.perf_counter() - t0, quick, rep.scale)
+    if convergence:
+        checks = converged_runs(checks, rep.scale)
+    write_report(out, rows, pngs, time.perf_counter() - t0, quick, rep.scale, checks if convergence else None)
     return rows
+
+
+def converged_runs(runs: dict[str, list], scale: float) -> dict[str, list]:
+    """Each claim's (label, trial) runs against their fine-step limit, batched by duration."""
+    from .convergence import compare_trials
+
+    by_duration: dict[float, list] = {}
+    for claim, labelled in runs.items():
+        d = max(1.0, DURATION_S[claim] * scale)
+        by_duration.setdefault(d, []).extend((claim, label, tr) for label, tr in labelled)
+    out: dict[str, list] = {claim: [] for claim in runs}
+    for d, items in by_duration.items():
+        rows = compare_trials([(f"{label}", tr) for _, label, tr in items], d)
+        for (claim, _, _), row in zip(items, rows):
+            out[claim].append(row)
+    return out
 
 
 def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     try:
-        rows = reproduce(args.out, quick=args.quick, figures=not args.no_figures, progress=args.progress)
+        rows = reproduce(args.out, quick=args.quick, figures=not args.no_figures, progress=args.progress,
+                         convergence=args.convergence)
     except ImportError as exc:
         print(f"armlab: figures need matplotlib (pip install 'armlab[report]'): {exc}", file=sys.stderr)
         return 2
@@ -449,5 +496,7 @@ def register_cli(subparsers) -> None:
     sub.add_argument("--out", default="reproduction", help="output directory (default ./reproduction)")
     sub.add_argument("--quick", action="store_true", help="durations cut to a fifth (for tests)")
     sub.add_argument("--no-figures", action="store_true", help="skip the PNGs (no matplotlib needed)")
+    sub.add_argument("--convergence", action="store_true",
+                     help="add a convergence table: every run again at a 20x smaller step (minutes)")
     add_progress_flag(sub)
     sub.set_defaults(func=cmd_reproduce)

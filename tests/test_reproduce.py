@@ -97,3 +97,17 @@ def test_the_c4_gates_are_the_gate_modes_they_are_named_after():
                                                             "model_error.payload_kg": PAYLOAD_ERROR_KG}), 30.0)
               for m in ("settle", "error")}
     assert 75.0 - loaded["error"].final_angle_deg > 10.0 > 2.0 > abs(75.0 - loaded["settle"].final_angle_deg)
+
+
+def test_convergence_table_holds_each_run_to_its_fine_step_limit():
+    from armlab import params as P
+    from armlab.reproduce import convergence_section, converged_runs
+    from armlab.trial import run_trial
+
+    runs = {"C1": [("fig6: friction 0", run_trial(P.resolve({"friction_loss": 0.0, "payload_kg": 0.5}), "epc", 1.0)),
+                   ("arm26", run_trial(P.resolve({}), "epc", 1.0))]}
+    checks = converged_runs(runs, scale=1 / 10)  # C1's 10 s cut to the 1 s these ran
+    assert [r.label for r in checks["C1"]] == ["fig6: friction 0", "arm26"]
+    assert all(r.fine_dt_ms == 0.05 and r.failures() == [] for r in checks["C1"])
+    table = [ln for ln in convergence_section(checks) if ln.startswith("| C1 |")]
+    assert len(table) == 2 and all(ln.endswith("| converged |") for ln in table)
