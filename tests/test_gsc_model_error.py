@@ -55,7 +55,7 @@ def test_gsc_removes_the_model_error(batched, controller):
 
 
 SLOW = ("Table 1's small band (Ki/Kp = 0.048/s, a ~20 s time constant) is slow: {} after 40 s "
-        "(tools/gsc_model_error.py); the paper's gains are kept")
+        "(python -m armlab.harness.gsc_model_error); the paper's gains are kept")
 
 
 @pytest.mark.parametrize("controller", [

@@ -1,6 +1,6 @@
 """Measure the GSC under model error: final error and time to within 0.5° / 0.3° per case.
 
-    python tools/gsc_model_error.py [--duration 40] [--set NAME=VALUE ...]
+    python -m armlab.harness.gsc_model_error [--duration 40] [--set NAME=VALUE ...]
 
 A measuring harness (issue 11), not part of the product: for epc (for comparison), epc-gsc,
 fepc-freeze-gsc and fepc-then-gsc, targets 30/75/120°, the exact model, unknown payloads 0.2
