@@ -75,7 +75,7 @@ def test_target_slider_moves_arm_and_plot(browser, lab, tmp_path):
     page.goto(lab.url)
     # the controls appear
     page.get_by_text("Target angle (deg)").first.wait_for(timeout=30_000)
-    page.get_by_role("button", name="Play").wait_for(timeout=10_000)
+    page.get_by_role("button", name="Pause").wait_for(timeout=10_000)  # the first visitor starts the arm
     for tab in ("Run", "Controller", "Arm", "Presets", "Help"):
         page.get_by_role("tab", name=tab).wait_for(timeout=10_000)
     for text in ("Run trial", "Speed (× real time)", "Elbow angle (deg)", "Tendon force (N)"):
@@ -198,8 +198,8 @@ def test_presets_files_and_refusals_in_the_browser(browser, lab, tmp_path):
 
 
 def test_sandbox_gives_each_browser_tab_its_own_arm(browser):
-    """Two real tabs on a sandbox server: each has the whole page; Play in one plays only its arm;
-    a third tab past --max-sessions reads that the lab is full."""
+    """Two real tabs on a sandbox server: each has the whole page and its own running arm; Pause
+    in one pauses only its arm; a third tab past --max-sessions reads that the lab is full."""
     from armlab.lab.app import LabApp
 
     app = LabApp(port=0, controller="epc", mode="sandbox", max_sessions=2).start()
@@ -208,17 +208,18 @@ def test_sandbox_gives_each_browser_tab_its_own_arm(browser):
         for _ in range(2):
             page = browser.new_page(viewport={"width": 1600, "height": 950})
             page.goto(app.url)
-            page.get_by_role("button", name="Play").wait_for(timeout=30_000)
+            page.get_by_role("button", name="Pause").wait_for(timeout=30_000)
             page.get_by_text("Elbow angle (deg)", exact=True).first.wait_for(timeout=10_000)
             pages.append(page)
         assert _until(lambda: len(app.sessions()) == 2)
         assert all(_until(lambda p=p: _pose(p, FOREARM) is not None) for p in pages)
-        pages[0].get_by_role("button", name="Play").click()
+        pages[0].get_by_role("button", name="Pause").click()
         first, second = (app.sessions()[k] for k in sorted(app.sessions()))
-        assert first.loop.wait_for(lambda s: s.playing and s.snapshot.time > 0.3, 20)
-        assert not second.loop.status().playing and second.loop.status().snapshot.time == 0.0
-        pages[0].get_by_role("button", name="Pause").wait_for(timeout=10_000)  # its own label changed
-        assert pages[1].get_by_role("button", name="Play").is_visible()
+        assert first.loop.wait_for(lambda s: not s.playing, 20)
+        t = second.loop.status().snapshot.time
+        assert second.loop.wait_for(lambda s: s.playing and s.snapshot.time > t + 0.3, 20)
+        pages[0].get_by_role("button", name="Play").wait_for(timeout=10_000)  # its own label changed
+        assert pages[1].get_by_role("button", name="Pause").is_visible()
 
         full = browser.new_page()
         full.goto(app.url)
@@ -231,3 +232,104 @@ def test_sandbox_gives_each_browser_tab_its_own_arm(browser):
         for p in pages:
             p.close()
         app.stop()
+
+
+# --- the lab as its users meet it (issue 12) ------------------------------------------------------
+
+def _open(browser, url, viewport=(1600, 950)):
+    page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
+    page.goto(url)
+    page.get_by_text("Try this first").first.wait_for(timeout=30_000)
+    return page
+
+
+def test_the_arm_moves_without_a_click(browser):
+    """A page opens on a running arm (sandbox: its own), its plot drawn from the first frame;
+    --paused (autoplay=False) keeps the arm waiting for Play."""
+    from armlab.lab.app import LabApp
+
+    app = LabApp(port=0, controller="epc", mode="sandbox").start()
+    paused = LabApp(port=0, controller="epc", mode="sandbox", autoplay=False).start()
+    try:
+        still = _open(browser, paused.url)  # its forearm stays at the initial angle
+        assert _until(lambda: _pose(still, FOREARM) is not None)
+        (quiet,) = paused.sessions().values()
+        still.get_by_role("button", name="Play").wait_for(timeout=10_000)
+        start_pose = _pose(still, FOREARM)
+
+        page = _open(browser, app.url)
+        (session,) = app.sessions().values()
+        assert _until(lambda: _pose(page, FOREARM) is not None)
+        assert _until(lambda: max(abs(a - b) for a, b in zip(_pose(page, FOREARM), start_pose)) > 0.05, 20), \
+            "the forearm did not move on its own"
+        assert session.loop.status().playing
+        page.get_by_role("button", name="Pause").wait_for(timeout=10_000)
+        # the angle plot shows the run from its start (x from t = 0, not an empty 0-100 axis)
+        uuid = session.plots.handles["angle"]._impl.uuid
+        assert _until(lambda: page.evaluate(
+            "(u) => { const p = (window.__viserTestpoints.uplots || {})[u];"
+            " return p ? p.chart.data[0][0] : null; }", uuid) == pytest.approx(0.0))
+        assert not quiet.loop.status().playing and quiet.loop.status().snapshot.time == 0.0
+        page.close()
+        still.close()
+    finally:
+        app.stop()
+        paused.stop()
+
+
+def test_a_bad_typed_value_reverts_and_says_the_range(browser, lab):
+    """Typed keystrokes wait for Enter; an out-of-range or non-numeric entry is not applied,
+    the box goes back and the page says the allowed range."""
+    page = _open(browser, lab.url)
+    box = page.get_by_label("Target angle (deg) value")
+    box.wait_for(timeout=10_000)
+    before = lab.loop.status().values["target_deg"]
+    box.focus()
+    box.fill("")
+    box.press_sequentially("4")  # an intermediate keystroke: 4 is in range but not meant
+    time.sleep(0.6)
+    lab.loop.flush()
+    assert lab.loop.status().values["target_deg"] == before
+    box.press_sequentially("0")
+    box.press("Enter")
+    assert lab.loop.wait_for(lambda s: s.values["target_deg"] == 40.0, 10)
+
+    box.fill("")
+    box.press_sequentially("500")
+    box.press("Enter")
+    page.get_by_text("outside the allowed range [0, 130]").first.wait_for(timeout=10_000)
+    assert _until(lambda: box.input_value() == "40")
+    lab.loop.flush()
+    assert lab.loop.status().values["target_deg"] == 40.0
+
+    box.focus()
+    box.fill("")
+    box.press_sequentially("abc")
+    page.get_by_role("button", name="Reset").click()  # leaving the box commits it
+    notice = page.locator("#armlab-notice")
+    notice.wait_for(timeout=10_000)
+    assert "not a number" in notice.inner_text() and "0 to 130" in notice.inner_text()
+    assert _until(lambda: box.input_value() == "40")
+    assert lab.loop.status().values["target_deg"] == 40.0
+    # the slider has its label as accessible name; PageDown moves it a tenth of the range
+    slider = page.get_by_role("slider", name="Target angle (deg)")
+    slider.focus()
+    slider.press("PageDown")
+    assert lab.loop.wait_for(lambda s: s.values["target_deg"] == pytest.approx(27.0), 10)
+    page.close()
+
+
+def test_a_stopped_server_is_announced(browser):
+    from armlab.lab.app import LabApp
+
+    app = LabApp(port=0, controller="epc").start()
+    page = _open(browser, app.url)
+    status = page.locator(".armlab-status")
+    assert _until(lambda: "Running" in status.inner_text(), 20)
+    app.stop()
+    # The page says so 3 s after the last heartbeat (page_hook.STALE_S). Not timed here: in
+    # headless software-WebGL Chromium on a loaded machine viser's page itself stalls for
+    # seconds when its socket closes, with or without the lab's script.
+    page.get_by_text("Disconnected from the lab server").first.wait_for(timeout=40_000)
+    assert "Running" not in status.inner_text()
+    page.close()

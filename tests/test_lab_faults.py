@@ -36,7 +36,8 @@ def pool():
 
 @pytest.fixture
 def sandbox():
-    app = LabApp(port=0, controller="epc", mode="sandbox", max_sessions=3).start()
+    # paused on arrival: these tests check that one tab's Play reaches only its own arm
+    app = LabApp(port=0, controller="epc", mode="sandbox", max_sessions=3, autoplay=False).start()
     yield app
     app.stop()
 

@@ -80,7 +80,8 @@ class LabApp:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, values: dict | None = None,
                  controller: str = "constant", model_path: str | Path | None = None,
-                 mode: str = "shared", max_sessions: int = MAX_SESSIONS, engine: str = "group"):
+                 mode: str = "shared", max_sessions: int = MAX_SESSIONS, engine: str = "group",
+                 autoplay: bool = True):
         if mode not in MODES:
             raise ValueError(f"unknown mode '{mode}'; choose from {', '.join(MODES)}")
         if engine not in ENGINES:
@@ -88,6 +89,9 @@ class LabApp:
         if max_sessions < 1:
             raise ValueError("max_sessions must be at least 1")
         self.mode, self.max_sessions = mode, int(max_sessions)
+        # alive on arrival: a tab's arm (sandbox) or the shared arm (first visitor) starts playing
+        self.autoplay = bool(autoplay)
+        self._started_shared = False
         self._defaults = (values, controller, model_path)
         self.refused = 0  # tabs turned away because the lab was full
         self._lock = threading.Lock()
@@ -108,6 +112,7 @@ class LabApp:
             if mode == "shared":
                 self.shared = LabSession(self.server, loop, self.model, self.index, STATIC_DIR)
                 self._sessions[-1] = self.shared
+                self.server.on_client_connect(self._on_shared_connect)
             else:
                 self.server.on_client_connect(self._on_connect)
                 self.server.on_client_disconnect(self._on_disconnect)
@@ -170,6 +175,13 @@ class LabApp:
             self.group.stop()
         self.server.stop()
 
+    def _on_shared_connect(self, client: viser.ClientHandle) -> None:
+        """Shared mode: the first visitor finds the arm running; later ones find it as it is."""
+        with self._lock:
+            first, self._started_shared = not self._started_shared, True
+        if first and self.autoplay and self.shared is not None:
+            self.shared.loop.play()
+
     # --- sandbox mode: a session per tab --------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:
         cid = client.client_id
@@ -190,6 +202,8 @@ class LabApp:
             session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
                                  camera=self.server.initial_camera, plot_points=SANDBOX_PLOT_POINTS)
             loop.start(self.group)
+            if self.autoplay:
+                loop.play()
         except Exception as exc:  # one tab's failed build must not take the server down
             print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}")
         with self._lock:

@@ -33,6 +33,8 @@ def register_cli(subparsers) -> None:
                         "sandbox: every browser tab its own arm, controls and plots")
     p.add_argument("--max-sessions", type=int, default=40,
                    help="sandbox mode: tabs served at once; the next one is told the lab is full (default 40)")
+    p.add_argument("--paused", action="store_true",
+                   help="the arm waits for Play (default: it runs as soon as a page opens)")
     p.set_defaults(func=cmd_serve, sets=[])
 
 
@@ -52,7 +54,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print(f"armlab: warning: listening on {args.host}: anyone who can reach this machine can "
               f"{'open a session on' if args.mode == 'sandbox' else 'control'} the lab", file=sys.stderr)
     app = LabApp(host=args.host, port=args.port, values=values, controller=controller, model_path=args.model,
-                 mode=args.mode, max_sessions=args.max_sessions)
+                 mode=args.mode, max_sessions=args.max_sessions, autoplay=not args.paused)
     app.start()
     bound = app.server.get_host()
     where = f" (bound to {bound}:{app.port})" if bound not in ("127.0.0.1", "localhost") else ""

@@ -7,7 +7,9 @@ what happened from the loop's status (see :meth:`LabControls.sync`).
 
 from __future__ import annotations
 
+import html
 import math
+import re
 import threading
 from pathlib import Path
 
@@ -15,8 +17,8 @@ import viser
 
 from .. import params as P
 from ..controllers import CONTROLLERS
-from . import exchange
-from .loop import SPEED_RANGE, LabLoop, LabStatus
+from . import exchange, page_hook
+from .loop import SPEED_RANGE, TRIAL_RANGE_S, LabLoop, LabStatus
 from .program import PROGRAMS
 
 # Friendlier labels for the two parameters a newcomer touches first.
@@ -83,13 +85,14 @@ class LabControls:
         self.server, self.loop = server, loop
         status = loop.status()
         self.shown: dict[str, float] = dict(status.values)  # what the sliders say
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # reverting a refused value re-enters _on_param
         self._setting = status.setting
         self.params: dict[str, viser.GuiInputHandle] = {}
         self.folders: dict[str, viser.GuiFolderHandle] = {}
         gui = server.gui
 
-        self.status_md = gui.add_markdown("")
+        # html, not markdown: the page script marks it "disconnected" when the server is gone
+        self.status_md = gui.add_html("")
         tabs = gui.add_tab_group()
         with tabs.add_tab("Run", viser.Icon.PLAYER_PLAY):
             self._build_run()
@@ -120,6 +123,8 @@ class LabControls:
                                hint="simulated seconds per wall-clock second")
         speed.on_update(lambda e: self._guard(e, self.loop.set_speed, speed.value))
         self.trial_len = gui.add_number("Trial length (s)", 5.0, min=0.1, max=120.0, step=0.1)
+        self._kept_trial_len = 5.0
+        self.trial_len.on_update(lambda e: self._on_trial_len(e))
         trial = gui.add_button("Run trial", icon=viser.Icon.PLAYER_TRACK_NEXT,
                                hint="reset, simulate the whole trial at full speed, show all of it")
         trial.on_click(lambda e: self._guard(e, self.loop.run_trial, self.trial_len.value))
@@ -169,7 +174,7 @@ class LabControls:
         step = p.resolution
         value = self.shown.get(p.name, p.default)
         h = self.server.gui.add_slider(
-            param_label(p), min=p.lo, max=p.hi, step=step, initial_value=value,
+            labelled_value(p, value), min=p.lo, max=p.hi, step=step, initial_value=value,
             marks=((p.lo, f"{p.lo:g}"), (p.hi, f"{p.hi:g}")),
             hint=f"{p.name}: {p.description}. Range {p.range_text} {p.unit}.",
         )
@@ -210,17 +215,39 @@ class LabControls:
         # Read and queue under one lock: callbacks run in a pool, out of order, and one that
         # read an older value must not queue it after the newest (a slider storm showed it).
         with self._lock:
-            value = float(self.params[name].value)
+            handle = self.params[name]
+            value = handle.value
             if self.shown.get(name) == value:  # our own sync assignment, or no change
                 return
+            try:
+                value = self.loop.set_param(name, value)
+            except P.ParamError as exc:  # not applied: the box goes back to the applied value
+                handle.value = self.shown[name]
+                tell(event.client, "Not applied", str(exc), "yellow")
+                return
             self.shown[name] = value
-            self._guard(event, self.loop.set_param, name, value)
+        self._relabel(name, value)
+
+    def _relabel(self, name: str, value: float) -> None:
+        text = labelled_value(P.BY_NAME[name], value)
+        if self.params[name].label != text:
+            self.params[name].label = text
 
     def _on_controller(self, event) -> None:
         name = self.controller.value
         self._show_controller_groups(name)
         if event.client is not None:  # a user's choice, not a sync
             self._guard(event, self.loop.set_controller, name)
+
+    def _on_trial_len(self, event) -> None:
+        """A typed trial length outside its range is not kept: the box goes back, the notice says why."""
+        lo, hi = TRIAL_RANGE_S
+        v = self.trial_len.value
+        if lo <= v <= hi:
+            self._kept_trial_len = v
+        elif event.client is not None:
+            self.trial_len.value = self._kept_trial_len
+            tell(event.client, "Not applied", f"trial length {v:g} s is outside [{lo:g}, {hi:g}] s", "yellow")
 
     def _toggle_play(self) -> None:
         if self.loop.status().playing:
@@ -266,7 +293,7 @@ class LabControls:
 
     # --- keeping in step with the loop (the app's pump thread) ----------------------------------------
     def sync(self, status: LabStatus) -> None:
-        text = status_text(status)
+        text = status_html(status)
         if text != self.status_md.content:  # unchanged text is not resent
             self.status_md.content = text
         if (self.play_btn.label == "Pause") != status.playing:
@@ -280,6 +307,7 @@ class LabControls:
             for name, v in changed.items():
                 if name in self.params:
                     self.params[name].value = v
+                    self._relabel(name, v)
             if self.controller.value != status.controller:
                 self.controller.value = status.controller
             self._show_controller_groups(status.controller)
@@ -317,6 +345,28 @@ def audience(target) -> list:
     if isinstance(target, viser.ViserServer):
         return list(target.get_clients().values())
     return [target]
+
+
+def readable(v: float) -> str:
+    """1.2e-7 and 1e6 rather than 0.00000012 and 1000000: %g without padded exponents."""
+    return re.sub(r"e([+-])0*(\d)", lambda m: "e" + ("-" if m[1] == "-" else "") + m[2], f"{v:.4g}")
+
+
+def labelled_value(p: P.Param, value: float) -> str:
+    """The slider label; for a value the slider's small box cannot show readably (tiny or huge
+    numbers) the label carries it, e.g. 'Global gain (1/unit) = 1.2e-7'."""
+    v = abs(float(value))
+    if v and (v < 1e-3 or v >= 1e4):
+        return f"{param_label(p)} = {readable(value)}"
+    return param_label(p)
+
+
+def status_html(s: LabStatus) -> str:
+    """:func:`status_text` as the HTML the status line shows (marked for the page script)."""
+    text = html.escape(status_text(s))
+    text = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
+    text = re.sub(r"`(.+?)`", r"<code>\1</code>", text)
+    return f'<div class="{page_hook.STATUS_CLASS}" style="padding:0 0.75em">{text.replace(chr(10) * 2, "<br>")}</div>'
 
 
 def status_text(s: LabStatus) -> str:

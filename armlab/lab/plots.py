@@ -71,30 +71,41 @@ class LivePlots:
     """
 
     def __init__(self, server: viser.ViserServer | viser.ClientHandle, height: int = 170,
-                 max_points: int = MAX_POINTS):
+                 max_points: int = MAX_POINTS, initial: tuple[list[str], np.ndarray] | None = None):
+        # ``initial``: (columns, rows) of the run so far, drawn from the first frame (no empty axes)
         self.max_points = max_points  # per series sent; fewer = less to encode per refresh
         self.handles: dict[str, viser.GuiUplotHandle] = {}
         for key, (title, curves) in CHARTS.items():
             n = 1 + len(curves) + sum(c.baseline for c in curves)
-            empty = tuple(np.zeros(2) for _ in range(n))
+            first = self._chart_data(curves, *initial) if initial is not None else None
             self.handles[key] = server.gui.add_uplot(
-                data=empty, series=_series(curves), title=title, height=height,
+                data=first or tuple(np.zeros(2) for _ in range(n)), series=_series(curves), title=title, height=height,
                 scales={"x": up.Scale(time=False)}, legend=up.Legend(show=True, live=False),
             )
 
     def show(self, columns: list[str], rows: np.ndarray, baseline: dict[str, np.ndarray] | None) -> None:
         """Draw ``rows`` (record columns ``columns``), thinned to ``max_points``."""
-        if len(rows) < 2:
+        if not len(rows):
             return
+        for key, (_, curves) in CHARTS.items():
+            self.handles[key].data = self._chart_data(curves, columns, rows, baseline)
+
+    def _chart_data(self, curves, columns: list[str], rows: np.ndarray, baseline=None) -> tuple | None:
+        """One chart's arrays: x, baselines, live curves. A run of one row (just reset) is drawn
+        as a point held for 10 ms, so the axes show where the run starts, not an empty 0–100."""
+        if not len(rows):
+            return None
+        col = {c: i for i, c in enumerate(columns)}
+        if len(rows) == 1:
+            rows = np.repeat(rows, 2, axis=0)
+            rows[1, col["time"]] += 0.01
         stride = max(1, -(-len(rows) // self.max_points))
         rows = rows[::stride]
-        col = {c: i for i, c in enumerate(columns)}
         x = rows[:, col["time"]]
-        for key, (_, curves) in CHARTS.items():
-            live = {c: rows[:, col[c.column]] * c.scale if c.column in col else np.zeros_like(x) for c in curves}
-            data = [x] + [self._baseline(baseline, c, x, live[c]) for c in curves if c.baseline]
-            data += [live[c] for c in curves]
-            self.handles[key].data = tuple(np.ascontiguousarray(d, dtype=np.float64) for d in data)
+        live = {c: rows[:, col[c.column]] * c.scale if c.column in col else np.zeros_like(x) for c in curves}
+        data = [x] + [self._baseline(baseline, c, x, live[c]) for c in curves if c.baseline]
+        data += [live[c] for c in curves]
+        return tuple(np.ascontiguousarray(d, dtype=np.float64) for d in data)
 
     def curve(self, chart: str, label: str) -> np.ndarray:
         """The y data a chart shows now for the series labelled ``label`` (for tests, bench)."""

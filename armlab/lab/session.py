@@ -8,11 +8,13 @@ are called by the app's pump thread and read only snapshots and the run record.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import viser
 
 from ..plant import plant_values
+from . import page_hook
 from .gui import LabControls
 from .loop import LabLoop
 from .plots import MAX_POINTS, LivePlots
@@ -20,6 +22,9 @@ from .scene import MujocoScene
 from .sweep_tab import SweepPanel
 
 LIVE_WINDOW_S = 10.0  # rolling plot window while the arm runs live
+BEAT_S = 1.0  # wall seconds between heartbeats to the page (it reports a silence of 3 s)
+TRY_FIRST = ("**Try this first:** drag *Target angle* (Run → Target) and watch the arm and the "
+             "angle plot follow; then *Push the arm* (Run → Disturbance).")
 
 
 def format_metrics(m: dict | None) -> str:
@@ -46,12 +51,17 @@ class LabSession:
         self.target, self.loop = target, loop
         self.scene = MujocoScene(target, model, index, camera=camera)
         gui = target.gui
+        gui.add_html(page_hook.hook_html())
+        self._beat = 0
+        self._beat_at = 0.0
+        self.beat_html = gui.add_html(page_hook.beat_html(0))
         gui.add_markdown("**armlab** · a muscle-driven elbow")
+        gui.add_markdown(TRY_FIRST)
         self.controls = LabControls(target, loop, static_dir)
         panel = gui.add_panel()
         with panel.add_tab("Plots", viser.Icon.CHART_LINE):
             self.metrics_md = gui.add_markdown(format_metrics(None))
-            self.plots = LivePlots(target, max_points=plot_points)
+            self.plots = LivePlots(target, max_points=plot_points, initial=loop.record.table())
         with panel.add_tab("Sweep", viser.Icon.GRID_DOTS):
             self.sweep = SweepPanel(target, loop)
         panel.dock_left()
@@ -88,6 +98,10 @@ class LabSession:
 
     def draw_text(self) -> None:
         """Status line, metrics, sweep progress and the loop's events (as notifications)."""
+        now = time.monotonic()
+        if now - self._beat_at >= BEAT_S:
+            self._beat_at, self._beat = now, self._beat + 1
+            self.beat_html.content = page_hook.beat_html(self._beat)
         self.controls.sync(self.loop.status())
         metrics = format_metrics(self.loop.step_metrics())
         if metrics != self.metrics_md.content:

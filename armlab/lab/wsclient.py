@@ -170,8 +170,10 @@ class VirtualTab:
         return None
 
     def markdown(self) -> list[str]:
+        """The text of every markdown and html element (the lab's status line is html)."""
         with self._lock:
-            return [g.props.get("_markdown", "") for g in self.state.gui.values() if g.kind == "GuiMarkdownMessage"]
+            return [g.props.get("_markdown", "") if g.kind == "GuiMarkdownMessage" else g.props.get("content", "")
+                    for g in self.state.gui.values() if g.kind in ("GuiMarkdownMessage", "GuiHtmlMessage")]
 
     async def set_value(self, label: str, value, kind: str | None = None) -> None:
         g = self.find(label, kind)
