@@ -113,3 +113,26 @@ def trial_metrics(trial) -> dict:
     if "ctrl.reachable" in trial.columns and len(trial.data):  # EPC's solve balanced the target
         out["epc_reachable"] = bool(trial.column("ctrl.reachable")[-1] > 0.5)
     return {k: _finite_or_none(x) for k, x in out.items()}
+
+
+def disturbance_info(time_s, angle_deg, start_s: float, end_s: float, reference_deg: float,
+                     band_deg: float = SETTLING_ABS_DEG) -> dict:
+    """Rejection of a push applied from ``start_s`` to ``end_s``; time_s, angle_deg shape (n,).
+
+    ``peak_deviation_deg``: largest |angle − reference| from the push on (reference: the angle
+    when it began); ``recovery_time_s``: from the end of the push until |angle − reference| stays
+    within ``band_deg`` (0 if it never left; None if not back by the last sample).
+    """
+    t = np.asarray(time_s, dtype=float)
+    y = np.asarray(angle_deg, dtype=float)
+    after = t >= start_s
+    out = {"peak_deviation_deg": None, "recovery_time_s": None}
+    if not after.any() or not np.all(np.isfinite(y[after])):
+        return out
+    dev = y[after] - reference_deg
+    out["peak_deviation_deg"] = float(np.max(np.abs(dev)))
+    tail = t >= end_s
+    if tail.any():
+        settled = settling_time(t[tail], y[tail] - reference_deg, band_deg)
+        out["recovery_time_s"] = settled if settled is None else round(settled + float(t[tail][0] - end_s), TIME_DIGITS)
+    return out

@@ -252,7 +252,9 @@ def test_bad_uploads_are_refused_and_the_setting_stays(pool, sandbox):
     assert "64 KB" in huge
     pool.call(tab.upload("Upload parameters (JSON)", "good.json", b'{"target_deg": 50}'))
     assert s.loop.wait_for(lambda st: st.values["target_deg"] == 50.0, 10)
-    assert _until(lambda: "Parameters loaded" in _titles(tab))
+    assert _until(lambda: "good.json accepted" in _titles(tab))
+    said = dict(tab.state.notifications)["good.json accepted"]
+    assert "1 changed" in said and "target_deg 75 → 50" in said  # one notice, saying what changed
 
 
 def test_a_failing_controller_pauses_only_its_session(pool, sandbox, monkeypatch):

@@ -206,6 +206,12 @@ def test_scene_draws_another_model_in_the_same_naming(tmp_path):
         assert np.abs(np.array(forearm.wxyz) - before).max() > 0.1
         payload_geom = model.geom("payload").id
         assert all(h.visible for h in scene.geoms[payload_geom])
+        # a payload EPC is not told about is drawn in its own colour, never the target ghost's
+        from armlab.lab.scene import GHOST_RGB, UNKNOWN_PAYLOAD_RGB
+        known = tuple(scene.geoms[payload_geom][0].color)
+        scene.update(1.2, 1.0, (0.1, 0.9), payload_visible=True, payload_unknown=True)
+        unknown = tuple(scene.geoms[payload_geom][0].color)
+        assert unknown == UNKNOWN_PAYLOAD_RGB and unknown != known and unknown != tuple(GHOST_RGB)
         assert len(scene.tendons) == model.ntendon
         loop = LabLoop(model_path=path).start()  # the simulation takes the same file
         loop.play()
@@ -232,5 +238,28 @@ def test_no_parameter_value_ends_the_loop():
         loop.set_params({})  # back to the defaults
         loop.play()
         assert loop.wait_for(lambda s: s.playing and not s.diverged and s.snapshot.time > 0.2, 20)
+    finally:
+        loop.stop()
+
+
+def test_a_push_gets_its_own_metrics_and_leaves_the_step_alone():
+    loop = LabLoop(controller="epc").start()
+    try:
+        loop.step(4000)  # 4 s at once, unpaced: the machine's load does not matter
+        loop.flush(60)
+        before = loop.step_metrics()
+        assert loop.disturbance_metrics() is None
+        loop.pulse(-15.0, 0.2)
+        loop.step(4000)
+        loop.flush(60)
+        push = loop.disturbance_metrics()
+        assert push is not None and push["peak_deviation_deg"] > 1.0
+        after = loop.step_metrics()
+        # the step's metrics stop where the push began: the knock shows in the push's own numbers
+        assert after["overshoot_pct"] == pytest.approx(before["overshoot_pct"], abs=1.0)
+        assert after["oscillations"] == before["oscillations"]
+        loop.reset()
+        loop.flush()
+        assert loop.disturbance_metrics() is None  # a new run has had no push
     finally:
         loop.stop()

@@ -121,3 +121,19 @@ def test_cli_json_carries_every_metric(capsys):
         assert k in out
     assert out["settling_time_s"] is None  # 1 s is not enough to settle
     assert set(out["feedforward"]) == {"flexor", "extensor"}
+
+
+def test_disturbance_metrics_measure_the_push_not_the_step():
+    from armlab.metrics import disturbance_info
+
+    t = np.arange(0, 3, 0.01)
+    # held at 75 deg; pushed down from 1.0 to 1.1 s, back with a first-order decay of 0.2 s
+    y = np.where(t < 1.0, 75.0, 75.0 - 8.0 * np.exp(-np.maximum(t - 1.1, 0.0) / 0.2))
+    out = disturbance_info(t, y, 1.0, 1.1, 75.0)
+    assert out["peak_deviation_deg"] == pytest.approx(8.0)
+    # |dev| ≤ 0.5 once 8·exp(-s/0.2) ≤ 0.5: s = 0.2·ln 16 ≈ 0.555 s after the push ends
+    assert out["recovery_time_s"] == pytest.approx(0.2 * math.log(16), abs=0.011)
+    # not back by the end: no recovery time, still a peak
+    cut = t < 1.3
+    out = disturbance_info(t[cut], y[cut], 1.0, 1.1, 75.0)
+    assert out["recovery_time_s"] is None and out["peak_deviation_deg"] == pytest.approx(8.0)

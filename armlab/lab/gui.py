@@ -282,14 +282,21 @@ class LabControls:
         name = str(file.name)[:80]
         try:
             values, controller = exchange.parse_params_json(file.content, set(CONTROLLERS))
-            self.loop.set_params({**self.loop.status().values, **values}, controller)
+            current = self.loop.status()
+            self.loop.set_params({**current.values, **values}, controller)
         except P.ParamError as exc:
             tell(event.client, f"{name} refused", str(exc), "red")
             return
         except Exception as exc:  # whatever a file holds, it must not reach further than a message
             tell(event.client, f"{name} refused", f"unreadable: {type(exc).__name__}", "red")
             return
-        tell(event.client, "Parameters loaded", f"{len(values)} values from {name}", "green")
+        changed = [f"{k} {readable(current.values[k])} → {readable(v)}" for k, v in values.items()
+                   if current.values.get(k) != v]
+        if controller and controller != current.controller:
+            changed.insert(0, f"controller {current.controller} → {controller}")
+        what = ("; ".join(changed[:6]) + (f"; and {len(changed) - 6} more" if len(changed) > 6 else "")
+                if changed else "nothing differed from the current setting")
+        tell(event.client, f"{name} accepted", f"{len(changed)} changed: {what}. The run restarts.", "green")
 
     # --- keeping in step with the loop (the app's pump thread) ----------------------------------------
     def sync(self, status: LabStatus) -> None:

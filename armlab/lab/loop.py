@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import params as P
 from ..controllers import CONTROLLERS, make_controller
-from ..metrics import step_info
+from ..metrics import disturbance_info, step_info
 from ..plant import plant_values  # the plant also carries the payload EPC is not told about
 from ..sim import ArmSim, Snapshot
 from .program import TargetProgram
@@ -83,6 +83,15 @@ class _Step:
     target_deg: float
 
 
+@dataclass(frozen=True)
+class _Push:
+    """A torque pulse being answered: when it ran and the angle it pushed the arm away from."""
+
+    start_s: float
+    end_s: float
+    reference_deg: float
+
+
 @dataclass
 class _Pace:
     """Maps wall-clock to simulated time: sim = sim0 + (wall − wall0)·speed."""
@@ -139,6 +148,7 @@ class LabLoop:
         self._program = TargetProgram()
         self._program_t0 = 0.0
         self._pulse = (0.0, -1.0)  # torque N·m, end time s
+        self._push: _Push | None = None  # the last pulse of this run, for its own metrics
         self._steps = 0
         self._version = 0
         self._setting = 0
@@ -307,16 +317,32 @@ class LabLoop:
 
     def step_metrics(self) -> dict | None:
         """DESIGN §4 metrics of the step being answered now, or None (no step to measure)."""
-        step, status = self._step, self._status
+        step, status, push = self._step, self._status, self._push
         if status.program.kind == "sine":
             return None
         _, rows = self.record.since("time", step.start_s, ("time", "angle"))
+        if push is not None and push.start_s >= step.start_s:  # a push is measured on its own
+            rows = rows[rows[:, 0] < push.start_s]
         if len(rows) < 3:
             return None
         t = rows[:, 0] - step.start_s
         q = np.degrees(rows[:, 1])
         try:
             return step_info(t, q, step.target_deg, step.initial_deg)
+        except Exception:  # a metric must never take the UI down
+            return None
+
+    def disturbance_metrics(self) -> dict | None:
+        """Peak deviation and recovery time of the last push of this run, or None (no push)."""
+        push = self._push
+        if push is None:
+            return None
+        _, rows = self.record.since("time", push.start_s, ("time", "angle"))
+        if len(rows) < 2:
+            return None
+        try:
+            return disturbance_info(rows[:, 0], np.degrees(rows[:, 1]), push.start_s, push.end_s,
+                                    push.reference_deg)
         except Exception:  # a metric must never take the UI down
             return None
 
@@ -492,6 +518,7 @@ class LabLoop:
         self._target = self._program.target_at(0.0, self._values["target_deg"])
         self._step = _Step(self.sim.time, self._values["initial_deg"], self._target)
         self._pulse = (0.0, -1.0)
+        self._push = None
         self._paused_reason = ""
         self._whole_run = False
         self._record(self._snap)
@@ -550,6 +577,7 @@ class LabLoop:
 
     def _start_pulse(self, torque: float, duration: float) -> None:
         self._pulse = (torque, self.sim.time + duration)
+        self._push = _Push(self.sim.time, self.sim.time + duration, self._snap.angle_deg)
 
     def _trial(self, duration: float) -> None:
         """Reset, then simulate ``duration`` s without pacing, in chunks (see :meth:`work`)."""

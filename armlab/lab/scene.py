@@ -21,6 +21,7 @@ REST_RGB = np.array([0.2, 0.25, 0.2])
 ACTIVE_RGB = np.array([0.9, 0.4, 0.2])
 GHOST_OPACITY = 0.22
 GHOST_RGB = (90, 170, 255)
+UNKNOWN_PAYLOAD_RGB = (190, 40, 160)  # a payload EPC is not told about: magenta, never the ghost's blue
 SKELETON_OPACITY = 0.45  # see-through bones: the tendons run inside the upper arm's capsule
 DIAL_STEP_DEG = 30  # angle labels around the joint every this many degrees
 TENDON_POINTS = 40  # every tendon drawn as this many points, so the line node keeps its size
@@ -98,7 +99,7 @@ class MujocoScene:
             for t in range(model.ntendon)
         }
         self.target_label = server.scene.add_label(f"{root}/target_label", "target", font_screen_scale=0.9)
-        self._payload_visible: bool | None = None
+        self._payload_visible: tuple[bool, bool] | None = None  # (shown, unknown to EPC)
         self._posed_static = False
         self._ghost_at: float | None = None  # the target angle the ghost is posed at
         self._reach_geoms = [g for g in self.geoms if int(model.geom_bodyid[g]) in self.ghosts]
@@ -232,8 +233,9 @@ class MujocoScene:
 
     # --- per frame -----------------------------------------------------------------------------
     def update(self, angle_rad: float, target_rad: float, activations: tuple[float, ...],
-               payload_visible: bool) -> None:
-        """Pose the arm at ``angle_rad``, the ghost at ``target_rad``, tint tendons by activation."""
+               payload_visible: bool, payload_unknown: bool = False) -> None:
+        """Pose the arm at ``angle_rad``, the ghost at ``target_rad``, tint tendons by activation;
+        the payload shows when it has mass, magenta when (part of) it is the model error."""
         m, d, g = self.model, self.data, self.ghost_data
         d.qpos[self.index.qpos] = angle_rad
         mujoco.mj_kinematics(m, d)
@@ -261,12 +263,15 @@ class MujocoScene:
                 self.tendon_labels[t].position = pts[0]  # the origin end: it names the muscle
                 a = activations[self.index.tendons.index(t)] if t in self.index.tendons else 0.0
                 h.colors = np.broadcast_to(np.array(activation_rgb(a), np.uint8), h.points.shape).copy()
-            if payload_visible != self._payload_visible:
-                self._payload_visible = payload_visible
+            if (payload_visible, payload_unknown) != self._payload_visible:
+                self._payload_visible = (payload_visible, payload_unknown)
                 for geom, handles in self.geoms.items():
                     if int(m.geom_bodyid[geom]) in self.payload_bodies:
+                        rgba = m.mat_rgba[m.geom_matid[geom]] if m.geom_matid[geom] >= 0 else m.geom_rgba[geom]
                         for h in handles:
                             h.visible = payload_visible
+                            if hasattr(h, "color"):
+                                h.color = UNKNOWN_PAYLOAD_RGB if payload_unknown else _rgb(rgba)
         self.server.flush()
 
     def _tendon_path(self, t: int) -> np.ndarray:

@@ -27,20 +27,36 @@ TRY_FIRST = ("**Try this first:** drag *Target angle* (Run → Target) and watch
              "angle plot follow; then *Push the arm* (Run → Disturbance).")
 
 
-def format_metrics(m: dict | None) -> str:
+NOT_SETTLED = ("— : not settled within the run so far (or undefined: no step, no rise). "
+               "Bands: 2 % of the step, ±0.5°.")
+
+
+def _shown(m: dict, key: str, unit: str = "", digits: int = 2) -> str:
+    v = m.get(key)
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    return f"{v:.{digits}f}{unit}" if isinstance(v, float) else f"{v}{unit}"
+
+
+def format_metrics(m: dict | None, push: dict | None = None) -> str:
+    """The step metrics as a table (up to a push, if one came), and the push's own metrics."""
     if m is None:
-        return "*Step-response metrics appear once the arm answers a step (not for the sine program).*"
-
-    def f(key, unit="", digits=2):
-        v = m.get(key)
-        return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}{unit}"
-
-    return (
-        "| rise 10–90 % | settle 2 % | settle ±0.5° | overshoot | oscillations | steady error |\n"
-        "|---|---|---|---|---|---|\n"
-        f"| {f('rise_time_s', ' s')} | {f('settling_time_s', ' s')} | {f('settling_time_abs_s', ' s')} "
-        f"| {f('overshoot_pct', ' %', 1)} | {m.get('oscillations', '—')} | {f('steady_state_error_deg', '°')} |"
-    )
+        text = "*Step-response metrics appear once the arm answers a step (not for the sine program).*"
+    else:
+        text = (
+            "| rise 10–90 % | settle 2 % | settle ±0.5° | overshoot | oscillations | steady error |\n"
+            "|---|---|---|---|---|---|\n"
+            f"| {_shown(m, 'rise_time_s', ' s')} | {_shown(m, 'settling_time_s', ' s')} "
+            f"| {_shown(m, 'settling_time_abs_s', ' s')} | {_shown(m, 'overshoot_pct', ' %', 1)} "
+            f"| {_shown(m, 'oscillations')} | {_shown(m, 'steady_state_error_deg', '°')} |"
+        )
+        if "—" in text:
+            text += f"\n\n*{NOT_SETTLED}*"
+    if push is not None:
+        back = _shown(push, "recovery_time_s", " s")
+        text += (f"\n\n**Push:** peak deviation {_shown(push, 'peak_deviation_deg', '°')} · back within "
+                 f"±0.5° after {back if back != '—' else '— (not yet)'} · step metrics above stop at the push")
+    return text
 
 
 class LabSession:
@@ -81,7 +97,8 @@ class LabSession:
             return
         self._last_version = s.version
         payload = plant_values(s.values)["payload_kg"]  # what the simulated hand carries
-        self.scene.update(s.snapshot.angle, math.radians(s.target_deg), s.snapshot.activation, payload > 0)
+        self.scene.update(s.snapshot.angle, math.radians(s.target_deg), s.snapshot.activation, payload > 0,
+                          payload_unknown=s.values.get("model_error.payload_kg", 0.0) > 0)
         self.frames += 1
 
     def draw_plots(self) -> None:
@@ -103,7 +120,7 @@ class LabSession:
             self._beat_at, self._beat = now, self._beat + 1
             self.beat_html.content = page_hook.beat_html(self._beat)
         self.controls.sync(self.loop.status())
-        metrics = format_metrics(self.loop.step_metrics())
+        metrics = format_metrics(self.loop.step_metrics(), self.loop.disturbance_metrics())
         if metrics != self.metrics_md.content:
             self.metrics_md.content = metrics
         self.sweep.sync()
