@@ -6,7 +6,7 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import Iterable, TextIO
 
 import numpy as np
 
@@ -52,8 +52,11 @@ class Trial:
         write_table(out, self.columns, self.data)
 
 
-def write_table(out: TextIO, columns: list[str], rows: np.ndarray) -> None:
-    """CSV of a trace: the header, then one row per recorded step (``armlab run --csv``)."""
+def write_table(out: TextIO, columns: list[str], rows: np.ndarray, comments: Iterable[str] = ()) -> None:
+    """CSV of a trace: ``comments`` as ``# `` lines (what the run is), the header, then one row
+    per recorded step (``armlab run --csv``). Readers skip them with e.g. pandas' comment="#"."""
+    for line in comments:
+        out.write("# " + " ".join(str(line).split()) + "\n")
     w = csv.writer(out)
     w.writerow(columns)
     w.writerows(rows.tolist())

@@ -107,33 +107,6 @@ def test_target_slider_moves_arm_and_plot(browser, lab, tmp_path):
     assert _until(lambda: max(abs(a - b) for a, b in zip(_pose(page, FOREARM), pose_before)) > 0.05), \
         "the forearm's pose did not change in the browser"
 
-    # a screenshot, for the README when asked: EPC kept as baseline, FEPC run over it
-    loop = lab.loop
-    try:
-        from armlab.presets import PRESETS
-        setting = dict(PRESETS["fig11"].values) if "fig11" in PRESETS else {}
-    except ImportError:
-        setting = {}
-    loop.set_params(setting, controller="epc")
-    loop.run_trial(5.0)
-    assert loop.wait_for(lambda s: s.whole_run and s.controller == "epc", 30)
-    loop.keep_baseline()
-    loop.set_controller("fepc")
-    loop.run_trial(5.0)
-    assert loop.wait_for(lambda s: s.whole_run and s.controller == "fepc", 30)
-    assert _until(lambda: _plot_target_last(page, angle_uuid, target_series) == pytest.approx(75.0))
-    slider.blur()
-    page.wait_for_timeout(1500)  # let the pump send the last curves and the metrics
-    # Run trial shows the complete curves: the browser's angle plot spans the whole 5 s
-    last_x, x_max = page.evaluate("(u) => { const c = window.__viserTestpoints.uplots[u].chart;"
-                                  " const x = c.data[0]; return [x[x.length - 1], c.scales.x.max]; }", angle_uuid)
-    assert last_x == pytest.approx(5.0) and x_max == pytest.approx(5.0)
-    # viser's "software WebGL" notice is about this headless machine, not the lab
-    page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
-    page.wait_for_timeout(300)
-    out = REPO / "static" / "screenshot.png" if os.environ.get("ARMLAB_SCREENSHOT") else tmp_path / "lab.png"
-    page.screenshot(path=str(out))
-    assert out.stat().st_size > 10_000
     page.close()
 
 
@@ -165,7 +138,13 @@ def test_presets_files_and_refusals_in_the_browser(browser, lab, tmp_path):
         page.get_by_text("Download run (CSV)").click()
     path = tmp_path / "run.csv"
     dl.value.save_as(path)
-    rows = list(csv.reader(path.open()))
+    assert dl.value.suggested_filename.startswith(f"armlab-{lab.loop.status().controller}-")
+    lines = path.read_text().splitlines()
+    comments = [line for line in lines if line.startswith("#")]
+    assert lines[: len(comments)] == comments  # the file says what it is before the table
+    assert any(line.startswith("# param target_deg = ") for line in comments)
+    assert any(line.startswith("# metric settling_time_s = ") for line in comments)
+    rows = list(csv.reader(lines[len(comments):]))
     columns, data = lab.loop.run_table()
     assert rows[0] == columns and len(rows) == len(data) + 1
 
@@ -332,4 +311,59 @@ def test_a_stopped_server_is_announced(browser):
     # seconds when its socket closes, with or without the lab's script.
     page.get_by_text("Disconnected from the lab server").first.wait_for(timeout=40_000)
     assert "Running" not in status.inner_text()
+    page.close()
+
+
+def _legend(page) -> str:
+    return " | ".join(page.locator(".u-legend").all_inner_texts())
+
+
+def test_two_kept_runs_appear_by_name_in_legend_and_table(browser, lab, tmp_path):
+    """EPC and FEPC on fig11's plant, kept with the Keep run button: both names in every plot's
+    legend and in the metrics table; a rename shows everywhere. Saves the comparison view
+    (static/comparison.png when ARMLAB_SCREENSHOT is set)."""
+    from armlab.presets import PRESETS
+
+    page = _open(browser, lab.url, viewport=(1280, 800))
+    loop, runs = lab.loop, lab.shared.runs
+    for controller in ("epc", "fepc"):
+        loop.set_params(dict(PRESETS["fig11"].values), controller=controller)
+        loop.run_trial(5.0)
+        assert loop.wait_for(lambda s: s.whole_run and s.controller == controller, 60)
+        n = len(runs.runs())
+        page.get_by_role("button", name="Keep run").click()
+        assert _until(lambda: len(runs.runs()) == n + 1)
+    names = [r.name for r in runs.runs()]
+    assert names[0].startswith("epc · ") and names[1].startswith("fepc · fig11")
+    metrics = page.locator("table").filter(has_text="settle 2 %")
+    assert _until(lambda: all(n in _legend(page) for n in names), 20), _legend(page)
+    assert _until(lambda: all(n in metrics.first.inner_text() for n in names), 20)
+    assert page.locator(".u-legend").count() == 4 and all(
+        names[0] in t for t in page.locator(".u-legend").all_inner_texts())
+    # the angle plot spans the whole 5 s trial, as its data does (a rebuilt chart kept a stale range)
+    def x_span():
+        uuid = lab.plots.handles["angle"]._impl.uuid
+        return page.evaluate("(u) => { const p = (window.__viserTestpoints.uplots || {})[u]; if (!p) return null;"
+                             " const c = p.chart, x = c.data[0]; return [x[x.length - 1], c.scales.x.max]; }", uuid)
+    assert _until(lambda: x_span() is not None and x_span()[0] == pytest.approx(5.0)
+                  and x_span()[1] == pytest.approx(5.0), 20), x_span()
+    # editable: the new name is the legend's and the table's
+    box = page.get_by_label("Run 1", exact=True)
+    box.fill("EPC on the less damped plant")
+    assert _until(lambda: "EPC on the less damped plant" in _legend(page), 20)
+    assert _until(lambda: "EPC on the less damped plant" in metrics.first.inner_text(), 20)
+    # a kept run downloads with its own name and header
+    with page.expect_download(timeout=20_000) as dl:
+        page.get_by_role("button", name="CSV").first.click()
+    assert dl.value.suggested_filename.startswith("armlab-epc-")
+    text = open(dl.value.path()).read()
+    assert text.startswith("# armlab run: EPC on the less damped plant\n# controller: epc")
+    page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
+    page.wait_for_timeout(1500)
+    out = REPO / "static" / "comparison.png" if os.environ.get("ARMLAB_SCREENSHOT") else tmp_path / "cmp.png"
+    page.screenshot(path=str(out))
+    assert out.stat().st_size > 10_000
+    # remove one: gone from the legend
+    page.get_by_role("button", name="Remove").first.click()
+    assert _until(lambda: "EPC on the less damped plant" not in _legend(page), 20)
     page.close()

@@ -284,9 +284,13 @@ def test_downloads_serve_only_the_asking_sessions_data(pool, sandbox):
         assert s.loop.wait_for(lambda st: st.whole_run and not st.trial_running, 60)
     pool.call(a.click("Download run (CSV)"))
     pool.call(a.click("Download parameters (JSON)"))
-    assert _until(lambda: {"armlab-run.csv", "armlab-params.json"} <= set(a.state.downloads))
+    def csv_name():
+        return next((n for n in a.state.downloads if n.startswith("armlab-epc-") and n.endswith(".csv")), None)
+    assert _until(lambda: csv_name() and "armlab-params.json" in a.state.downloads)
     assert json.loads(a.state.downloads["armlab-params.json"])["values"]["target_deg"] == 40.0
-    csv_a = a.state.downloads["armlab-run.csv"].decode()
+    text = a.state.downloads[csv_name()].decode()
+    assert "# param target_deg = 40 deg\n" in text  # the file says which run it is
+    csv_a = "".join(line for line in text.splitlines(keepends=True) if not line.startswith("# "))
     assert csv_a == exchange.run_csv(*sa.loop.run_table())
     assert csv_a != exchange.run_csv(*sb.loop.run_table())
     assert not b.state.downloads  # nothing was sent to the other tab

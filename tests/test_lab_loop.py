@@ -11,6 +11,7 @@ import json
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from armlab import params as P
@@ -75,10 +76,14 @@ def test_server_runs_commands_and_plots(app):
     assert metrics is not None
     assert metrics["final_angle_deg"] == pytest.approx(loop.status().snapshot.angle_deg, abs=0.1)
 
-    # keep as baseline: frozen curves overlay the next run
-    loop.keep_baseline()
-    loop.flush()
-    assert loop.baseline() is not None and len(loop.baseline()["time"]) > 100
+    # keep the run: it is named, and its curve is drawn under that name beside the live one
+    columns, rows = loop.record.table()
+    kept = app.shared.runs.keep(columns, rows, "epc", loop.status().values, loop.step_metrics())
+    assert kept.name.startswith("epc · ") and "target_deg=40" in kept.name
+    assert _wait(lambda: kept.name in [s.get("label") for s in app.plots.handles["angle"].series])
+    assert app.plots.curve("angle", kept.name)[-1] == pytest.approx(np.degrees(rows[-1, columns.index("angle")]))
+    text = kept.csv()
+    assert text.startswith("# armlab run: epc") and "# param target_deg = 40 deg" in text
 
     # the CSV has the columns of `armlab run --csv` for the same controller
     columns, rows = loop.run_table()

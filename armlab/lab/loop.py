@@ -156,8 +156,6 @@ class LabLoop:
         self._achieved = math.nan
         self._pace = _Pace()
         self.record = RunRecord(Snapshot.columns() + [TARGET_COLUMN])
-        self._baseline: dict[str, np.ndarray] | None = None
-        self._baseline_lock = threading.Lock()
         self._controller_name = ""
         self._use_controller(controller)
 
@@ -286,12 +284,6 @@ class LabLoop:
         P.check_value("target_deg", other_deg)
         self._send(lambda: self._set_program(program))
 
-    def keep_baseline(self) -> None:
-        self._send(self._keep_baseline)
-
-    def clear_baseline(self) -> None:
-        self._send(self._clear_baseline)
-
     # --- reading (any thread) --------------------------------------------------------------------
     def status(self) -> LabStatus:
         return self._status
@@ -303,11 +295,6 @@ class LabLoop:
                 out.append(self._events.get_nowait())
             except queue.Empty:
                 return out
-
-    def baseline(self) -> dict[str, np.ndarray] | None:
-        """The frozen run kept for comparison: column name → array (a shared read-only copy)."""
-        with self._baseline_lock:
-            return self._baseline
 
     def run_table(self) -> tuple[list[str], np.ndarray]:
         """The current run as ``armlab run --csv`` has it: (columns, rows), one row per 10 ms."""
@@ -604,15 +591,6 @@ class LabLoop:
         if not self.sim.diverged and not self._paused_reason:
             self._events.put(LabEvent("info", "Trial done", f"{self._trial_s:g} s simulated; curves show the whole trial."))
         self._publish()
-
-    def _keep_baseline(self) -> None:
-        columns, rows = self.record.table()
-        with self._baseline_lock:
-            self._baseline = {c: rows[:, i].copy() for i, c in enumerate(columns)}
-
-    def _clear_baseline(self) -> None:
-        with self._baseline_lock:
-            self._baseline = None
 
 
 DRAIN_BUDGET_S = 0.005  # a grouped loop's commands per turn: a slider storm stalls no other session

@@ -15,7 +15,8 @@ element's ``onerror`` does, so an image that cannot load runs this script once p
   plain decimal, which the box's parser reads); blur does not clamp. An empty or non-numeric
   entry is refused on the page (box back to its value, a notice with the range); an out-of-range
   number goes to the server, which refuses it, says the range and sets the box back;
-- names each slider thumb (and its box) after its label, for screen readers and tests;
+- names each slider thumb (and its box) and each text box after its label, for screen readers
+  and tests;
 - Space toggles Play/Pause when focus is not in a text box, on a button or in a list;
   PageUp/PageDown move a focused slider by a tenth of its range;
 - watches a heartbeat the server writes every second (:data:`BEAT_ATTR`); when none arrives for
@@ -147,6 +148,14 @@ _SCRIPT = r"""
       if (box) box.setAttribute('aria-label', name + ' value');
     });
   }
+  function nameInputs() {  // text boxes: viser's label points at an id the box does not carry
+    document.querySelectorAll('label[for]:not([data-armlab-named])').forEach((label) => {
+      const row = label.closest('.mantine-Flex-root');
+      const box = row && row.querySelector('input.mantine-TextInput-input:not([aria-label]), textarea:not([aria-label])');
+      label.dataset.armlabNamed = '1';
+      if (box) box.setAttribute('aria-label', label.textContent.trim());
+    });
+  }
   function banner(show) {
     let b = document.getElementById('armlab-offline');
     if (show && !b) {
@@ -165,6 +174,7 @@ _SCRIPT = r"""
   }
   setInterval(() => {
     nameSliders();
+    nameInputs();
     const beat = document.querySelector('[%(beat)s]');
     const value = beat ? beat.getAttribute('%(beat)s') : null;
     if (value !== null && value !== A.lastBeat) { A.lastBeat = value; A.lastSeen = Date.now(); }

@@ -2,7 +2,8 @@
 
 Each chart is one viser uPlot whose ``data`` is reassigned from the run record (viser has no
 append; reassigning a 2000-point window costs well under a millisecond). x is simulated time.
-A kept baseline run is drawn dashed grey beneath, interpolated onto the current x.
+Kept runs (:mod:`armlab.lab.runs`) are drawn beneath in their own colours, named in the legend,
+interpolated onto the current x.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import viser
 import viser.uplot as up
 
 MAX_POINTS = 2000  # per series; longer windows are decimated
-FLEXOR, EXTENSOR, TARGET, BASELINE = "#d9480f", "#1c7ed6", "#2b2b2b", "#9e9e9e"
+FLEXOR, EXTENSOR, TARGET = "#d9480f", "#1c7ed6", "#2b2b2b"
 
 
 @dataclass(frozen=True)
@@ -24,19 +25,19 @@ class Curve:
     color: str
     scale: float = 1.0  # multiply the recorded value (e.g. rad → deg)
     dash: tuple[float, ...] = ()
-    baseline: bool = True  # overlay this column from the kept baseline
+    compare: bool = True  # overlay this column from every kept run
 
 
 DEG = 57.29577951308232
 CHARTS: dict[str, tuple[str, tuple[Curve, ...]]] = {
     "angle": ("Elbow angle (deg)", (
         Curve("angle", "angle", "#2f9e44", DEG),
-        Curve("target", "lab.target_deg", TARGET, dash=(6, 4), baseline=False),
+        Curve("target", "lab.target_deg", TARGET, dash=(6, 4), compare=False),
     )),
     "drive": ("Excitation u and activation a (-)", (
-        Curve("u flexor", "excitation.flexor", FLEXOR, dash=(3, 3), baseline=False),
+        Curve("u flexor", "excitation.flexor", FLEXOR, dash=(3, 3), compare=False),
         Curve("a flexor", "activation.flexor", FLEXOR),
-        Curve("u extensor", "excitation.extensor", EXTENSOR, dash=(3, 3), baseline=False),
+        Curve("u extensor", "excitation.extensor", EXTENSOR, dash=(3, 3), compare=False),
         Curve("a extensor", "activation.extensor", EXTENSOR),
     )),
     "force": ("Tendon force (N)", (
@@ -50,48 +51,75 @@ CHARTS: dict[str, tuple[str, tuple[Curve, ...]]] = {
 }
 
 
-def _series(curves: tuple[Curve, ...]) -> tuple[up.Series, ...]:
-    """x, then the baseline curves (drawn first, so beneath), then the live curves."""
+def _series(curves: tuple[Curve, ...], runs=()) -> tuple[up.Series, ...]:
+    """x, then each kept run's curves (drawn first, so beneath), then the live curves."""
     out = [up.Series(label="t (s)")]
+    compared = [c for c in curves if c.compare]
+    for r in runs:
+        for k, c in enumerate(compared):
+            label = r.name if len(compared) == 1 else f"{r.name}: {c.label}"
+            out.append(up.Series(label=label, stroke=r.colour, width=1.5, **({"dash": (5, 3)} if k else {})))
     for c in curves:
-        if c.baseline:
-            out.append(up.Series(label=f"baseline {c.label}", stroke=BASELINE, width=1.5,
-                                 dash=(4, 4)))
-    for c in curves:
-        out.append(up.Series(label=c.label, stroke=c.color, width=2, **({"dash": c.dash} if c.dash else {})))
+        out.append(up.Series(label=c.label if not runs else f"live: {c.label}", stroke=c.color, width=2,
+                             **({"dash": c.dash} if c.dash else {})))
     return tuple(out)
 
 
 class LivePlots:
-    """The four charts; :meth:`show` draws a slice of the run record (and the baseline).
+    """The four charts; :meth:`show` draws a slice of the run record (and the kept runs).
 
-    The series never change after creation: viser rebuilds a chart whose series change and
-    then keeps a stale x range. uPlot loses a chart's y axis when a series is null throughout,
-    so a missing baseline is a copy of the live curve, hidden beneath it, rather than NaN.
+    The series change only when the kept runs shown change (a keep, rename, hide or removal);
+    the charts are then built anew in place. uPlot loses a chart's y axis when a series is
+    null throughout, so a kept run with no sample in the shown x range keeps one point.
     """
 
     def __init__(self, server: viser.ViserServer | viser.ClientHandle, height: int = 170,
-                 max_points: int = MAX_POINTS, initial: tuple[list[str], np.ndarray] | None = None):
-        # ``initial``: (columns, rows) of the run so far, drawn from the first frame (no empty axes)
+                 max_points: int = MAX_POINTS, initial: tuple[list[str], np.ndarray] | None = None,
+                 container=None):
+        # ``initial``: (columns, rows) of the run so far, drawn from the first frame (no empty axes);
+        # ``container``: the GUI container (tab, folder) the charts are in, to rebuild them there
+        self.server, self.height, self.container = server, height, container
         self.max_points = max_points  # per series sent; fewer = less to encode per refresh
         self.handles: dict[str, viser.GuiUplotHandle] = {}
+        self._runs_shown: tuple = ()  # (key, name, colour) of the kept runs the series carry
         for key, (title, curves) in CHARTS.items():
-            n = 1 + len(curves) + sum(c.baseline for c in curves)
             first = self._chart_data(curves, *initial) if initial is not None else None
-            self.handles[key] = server.gui.add_uplot(
-                data=first or tuple(np.zeros(2) for _ in range(n)), series=_series(curves), title=title, height=height,
-                scales={"x": up.Scale(time=False)}, legend=up.Legend(show=True, live=False),
-            )
+            self.handles[key] = self._add(key, first or tuple(np.zeros(2) for _ in range(1 + len(curves))))
 
-    def show(self, columns: list[str], rows: np.ndarray, baseline: dict[str, np.ndarray] | None) -> None:
-        """Draw ``rows`` (record columns ``columns``), thinned to ``max_points``."""
+    def _add(self, key: str, data: tuple, runs=(), order: float | None = None) -> viser.GuiUplotHandle:
+        title, curves = CHARTS[key]
+        return self.server.gui.add_uplot(
+            data=data, series=_series(curves, runs), title=title, height=self.height, order=order,
+            scales={"x": up.Scale(time=False)}, legend=up.Legend(show=True, live=False),
+        )
+
+    def _rebuild(self, key: str, data: tuple, runs) -> None:
+        """A new chart in the old one's place: viser's client keeps a rebuilt chart's x range
+        relative to the old one's, which left it stale (0–16 s around a 5 s trial)."""
+        old = self.handles[key]
+        if self.container is not None:
+            with self.container:
+                self.handles[key] = self._add(key, data, runs, order=old.order)
+        else:
+            self.handles[key] = self._add(key, data, runs, order=old.order)
+        old.remove()
+
+    def show(self, columns: list[str], rows: np.ndarray, runs=()) -> None:
+        """Draw ``rows`` (record columns ``columns``), thinned to ``max_points``, over ``runs``
+        (the visible :class:`~armlab.lab.runs.KeptRun`)."""
         if not len(rows):
             return
+        shown = tuple((r.key, r.name, r.colour) for r in runs)
         for key, (_, curves) in CHARTS.items():
-            self.handles[key].data = self._chart_data(curves, columns, rows, baseline)
+            data = self._chart_data(curves, columns, rows, runs)
+            if shown != self._runs_shown:
+                self._rebuild(key, data, runs)
+            else:
+                self.handles[key].data = data
+        self._runs_shown = shown
 
-    def _chart_data(self, curves, columns: list[str], rows: np.ndarray, baseline=None) -> tuple | None:
-        """One chart's arrays: x, baselines, live curves. A run of one row (just reset) is drawn
+    def _chart_data(self, curves, columns: list[str], rows: np.ndarray, runs=()) -> tuple | None:
+        """One chart's arrays: x, kept runs, live curves. A run of one row (just reset) is drawn
         as a point held for 10 ms, so the axes show where the run starts, not an empty 0–100."""
         if not len(rows):
             return None
@@ -103,7 +131,7 @@ class LivePlots:
         rows = rows[::stride]
         x = rows[:, col["time"]]
         live = {c: rows[:, col[c.column]] * c.scale if c.column in col else np.zeros_like(x) for c in curves}
-        data = [x] + [self._baseline(baseline, c, x, live[c]) for c in curves if c.baseline]
+        data = [x] + [self._kept(r, c, x, live[c]) for r in runs for c in curves if c.compare]
         data += [live[c] for c in curves]
         return tuple(np.ascontiguousarray(d, dtype=np.float64) for d in data)
 
@@ -111,12 +139,16 @@ class LivePlots:
         """The y data a chart shows now for the series labelled ``label`` (for tests, bench)."""
         h = self.handles[chart]
         labels = [s.get("label") for s in h.series]
+        if label not in labels and f"live: {label}" in labels:
+            label = f"live: {label}"
         return np.asarray(h.data[labels.index(label)])
 
     @staticmethod
-    def _baseline(baseline, c: Curve, x: np.ndarray, live: np.ndarray) -> np.ndarray:
-        if baseline and c.column in baseline and len(baseline["time"]) >= 2:
-            y = np.interp(x, baseline["time"], baseline[c.column] * c.scale, left=np.nan, right=np.nan)
-            if np.isfinite(y).any():
-                return y
-        return live
+    def _kept(run, c: Curve, x: np.ndarray, live: np.ndarray) -> np.ndarray:
+        if c.column in run.columns and len(run.data) >= 2:
+            y = np.interp(x, run.column("time"), run.column(c.column) * c.scale, left=np.nan, right=np.nan)
+        else:
+            y = np.full_like(x, np.nan)
+        if not np.isfinite(y).any():
+            y[0] = live[0]  # one point, not a line: keeps uPlot's y axis, shows nothing false
+        return y

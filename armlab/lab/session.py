@@ -18,6 +18,7 @@ from . import page_hook
 from .gui import LabControls
 from .loop import LabLoop
 from .plots import MAX_POINTS, LivePlots
+from .runs import RunShelf
 from .scene import MujocoScene
 from .sweep_tab import SweepPanel
 
@@ -38,24 +39,31 @@ def _shown(m: dict, key: str, unit: str = "", digits: int = 2) -> str:
     return f"{v:.{digits}f}{unit}" if isinstance(v, float) else f"{v}{unit}"
 
 
-def format_metrics(m: dict | None, push: dict | None = None) -> str:
-    """The step metrics as a table (up to a push, if one came), and the push's own metrics."""
-    if m is None:
-        text = "*Step-response metrics appear once the arm answers a step (not for the sine program).*"
-    else:
-        text = (
-            "| rise 10–90 % | settle 2 % | settle ±0.5° | overshoot | oscillations | steady error |\n"
-            "|---|---|---|---|---|---|\n"
-            f"| {_shown(m, 'rise_time_s', ' s')} | {_shown(m, 'settling_time_s', ' s')} "
-            f"| {_shown(m, 'settling_time_abs_s', ' s')} | {_shown(m, 'overshoot_pct', ' %', 1)} "
-            f"| {_shown(m, 'oscillations')} | {_shown(m, 'steady_state_error_deg', '°')} |"
-        )
-        if "—" in text:
-            text += f"\n\n*{NOT_SETTLED}*"
+def _metrics_row(name: str, m: dict | None, push: dict | None, pushes: bool) -> str:
+    m = m or {}
+    cells = [_shown(m, "rise_time_s", " s"), _shown(m, "settling_time_s", " s"),
+             _shown(m, "settling_time_abs_s", " s"), _shown(m, "overshoot_pct", " %", 1),
+             _shown(m, "oscillations"), _shown(m, "steady_state_error_deg", "°")]
+    if pushes:
+        cells += ([_shown(push, "peak_deviation_deg", "°"), _shown(push, "recovery_time_s", " s")]
+                  if push is not None else ["", ""])
+    return f"| {name.replace('|', '/')} | " + " | ".join(cells) + " |"
+
+
+def format_metrics(m: dict | None, push: dict | None = None, runs=()) -> str:
+    """The metrics table: a row per kept run, then the live run (its step measured up to a push,
+    if one came; the push measured on its own)."""
+    if m is None and push is None and not runs:
+        return "*Step-response metrics appear once the arm answers a step (not for the sine program).*"
+    pushes = push is not None or any(r.push is not None for r in runs)  # push columns only then
+    text = ("| run | rise 10–90 % | settle 2 % | settle ±0.5° | overshoot | oscillations | steady error "
+            + ("| push peak | push recovery " if pushes else "") + "|\n|" + "---|" * (9 if pushes else 7) + "\n")
+    text += "\n".join([_metrics_row(r.name, r.metrics, r.push, pushes) for r in runs]
+                      + [_metrics_row("**live**", m, push, pushes)])
+    if "—" in text:
+        text += f"\n\n*{NOT_SETTLED}*"
     if push is not None:
-        back = _shown(push, "recovery_time_s", " s")
-        text += (f"\n\n**Push:** peak deviation {_shown(push, 'peak_deviation_deg', '°')} · back within "
-                 f"±0.5° after {back if back != '—' else '— (not yet)'} · step metrics above stop at the push")
+        text += "\n\n*A push is measured on its own: the step columns stop where it began.*"
     return text
 
 
@@ -73,11 +81,13 @@ class LabSession:
         self.beat_html = gui.add_html(page_hook.beat_html(0))
         gui.add_markdown("**armlab** · a muscle-driven elbow")
         gui.add_markdown(TRY_FIRST)
-        self.controls = LabControls(target, loop, static_dir)
+        self.runs = RunShelf()
+        self.controls = LabControls(target, loop, static_dir, self.runs)
         panel = gui.add_panel()
-        with panel.add_tab("Plots", viser.Icon.CHART_LINE):
+        with panel.add_tab("Plots", viser.Icon.CHART_LINE) as plots_tab:
             self.metrics_md = gui.add_markdown(format_metrics(None))
-            self.plots = LivePlots(target, max_points=plot_points, initial=loop.record.table())
+            self.plots = LivePlots(target, max_points=plot_points, initial=loop.record.table(),
+                                   container=plots_tab)
         with panel.add_tab("Sweep", viser.Icon.GRID_DOTS):
             self.sweep = SweepPanel(target, loop)
         panel.dock_left()
@@ -85,7 +95,7 @@ class LabSession:
         self.frames = 0  # scene frames sent
         self.plot_updates = 0
         self._last_version = -1  # status version of the last scene frame
-        self._plotted = (-1, None)  # (status version, id of the baseline) last plotted
+        self._plotted = (-1, -1)  # (status version, kept runs' version) last plotted
         self._live_rows = int(LIVE_WINDOW_S / (loop.dt * loop.record_every)) + 1
         self.closed = False
 
@@ -103,14 +113,13 @@ class LabSession:
 
     def draw_plots(self) -> None:
         s = self.loop.status()
-        baseline = self.loop.baseline()
-        key = (s.version, id(baseline))  # the loop publishes a new version whenever the run changes
+        key = (s.version, self.runs.version)  # the loop publishes a new version whenever the run changes
         if key == self._plotted:
             return  # nothing new to show
         self._plotted = key
         last = None if s.whole_run or s.trial_running else self._live_rows
         columns, rows = self.loop.record.table(last)
-        self.plots.show(columns, rows, baseline)
+        self.plots.show(columns, rows, [r for r in self.runs.runs() if r.visible])
         self.plot_updates += 1
 
     def draw_text(self) -> None:
@@ -120,7 +129,7 @@ class LabSession:
             self._beat_at, self._beat = now, self._beat + 1
             self.beat_html.content = page_hook.beat_html(self._beat)
         self.controls.sync(self.loop.status())
-        metrics = format_metrics(self.loop.step_metrics(), self.loop.disturbance_metrics())
+        metrics = format_metrics(self.loop.step_metrics(), self.loop.disturbance_metrics(), self.runs.runs())
         if metrics != self.metrics_md.content:
             self.metrics_md.content = metrics
         self.sweep.sync()
