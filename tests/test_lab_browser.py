@@ -131,6 +131,10 @@ def test_presets_files_and_refusals_in_the_browser(browser, lab, tmp_path):
         expected = {**lab.loop.status().values, **PRESETS[name].values}
         assert lab.loop.wait_for(lambda s: all(s.values[k] == v for k, v in PRESETS[name].values.items()), 10)
         assert _until(lambda: all(lab.controls.params[k].value == expected[k] for k in PRESETS[name].values))
+        assert lab.controls.preset.value == name
+        lab.loop.set_param("initial_deg", 5.0)  # one value changed: no longer the preset's setting
+        combo = page.get_by_role("combobox", name="Preset")
+        assert _until(lambda: combo.input_value() == f"custom (from {name})"), combo.input_value()
 
     lab.loop.run_trial(1.0)
     assert lab.loop.wait_for(lambda s: s.whole_run, 30)

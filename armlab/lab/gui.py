@@ -88,6 +88,9 @@ class LabControls:
         self.server, self.loop = server, loop
         self.runs = runs if runs is not None else RunShelf()
         self._runs_version = -1
+        self._closing = threading.Event()
+        # the preset picked: name, values, controller, and the loop's setting count before it applied
+        self._preset_applied: tuple[str, dict, str, int] | None = None
         status = loop.status()
         self.shown: dict[str, float] = dict(status.values)  # what the sliders say
         self._lock = threading.RLock()  # reverting a refused value re-enters _on_param
@@ -110,6 +113,7 @@ class LabControls:
                 self._build_groups("plant")
         with tabs.add_tab("Presets", viser.Icon.FILE):
             self._build_presets()
+            self._build_lessons()
             self._build_files()
         with tabs.add_tab("Help", viser.Icon.HELP):
             gui.add_markdown(load_help(static_dir))
@@ -262,6 +266,57 @@ class LabControls:
             self.preset_md = gui.add_markdown("Pick a preset to load a figure's setting.")
             self.preset.on_update(lambda e: self._on_preset(e, presets))
 
+    def _build_lessons(self) -> None:
+        from .lessons import LESSONS
+
+        gui = self.server.gui
+        with gui.add_folder("Lessons"):
+            names = tuple(lesson.name for lesson in LESSONS)
+            self.lesson = gui.add_dropdown("Lesson", names, initial_value=names[0],
+                                           hint="runs each side as a full-speed trial and keeps it as a named run")
+            self.lesson_md = gui.add_markdown("")
+            go = gui.add_button("Run lesson", icon=viser.Icon.BOOK)
+            self.lesson.on_update(lambda e: self._show_lesson())
+            self._show_lesson()
+            go.on_click(lambda e: self._start_lesson(e))
+        self._lesson_thread: threading.Thread | None = None
+
+    def _show_lesson(self) -> None:
+        from .lessons import BY_NAME
+
+        lesson = BY_NAME.get(self.lesson.value)
+        if lesson is not None:
+            sides = " vs ".join(side.label for side in lesson.sides)
+            self.lesson_md.content = f"**{sides}** ({lesson.duration_s:g} s each). Look at: *{lesson.look_at}*"
+
+    def _start_lesson(self, event) -> None:
+        from .lessons import BY_NAME, run_lesson
+
+        lesson = BY_NAME.get(self.lesson.value)
+        if lesson is None:
+            return
+        with self._lock:
+            if self._lesson_thread is not None and self._lesson_thread.is_alive():
+                tell(event.client, "Lesson running", "wait for it to finish", "yellow")
+                return
+
+            def work(client=event.client):
+                try:
+                    kept = run_lesson(lesson, self.loop, self.runs, stop=self._closing)
+                except P.ParamError as exc:
+                    tell(client, "Lesson stopped", str(exc), "red")
+                    return
+                if kept:
+                    tell(client, lesson.name, f"kept {', '.join(kept)}. Look at: {lesson.look_at}", "green")
+
+            self._lesson_thread = threading.Thread(target=work, name="armlab-lesson", daemon=True)
+            self._lesson_thread.start()
+        tell(event.client, lesson.name, f"running {len(lesson.sides)} trials at full speed…", "blue")
+
+    def close(self) -> None:
+        """Stop a running lesson before its next side (the session is closing)."""
+        self._closing.set()
+
     def _build_files(self) -> None:
         gui = self.server.gui
         with gui.add_folder("Export / import"):
@@ -330,13 +385,19 @@ class LabControls:
         name = self.preset.value
         if name not in presets or event.client is None:
             return
+        with self._lock:
+            self._preset_applied = None  # until this one is applied
         preset = presets[name]
+        setting = self.loop.status().setting
         try:
             self.loop.set_params(dict(preset.values), preset.controller)
         except P.ParamError as exc:
             tell(event.client, "Preset not applied", str(exc), "red")
             return
         self.preset_md.content = f"**{name}** — {preset.summary}\n\n{preset.why}"
+        with self._lock:
+            self._preset_applied = (name, P.resolve(preset.values), preset.controller or self.loop.status().controller,
+                                    setting)
 
     # Downloads: built in memory from this panel's own loop, sent to the asking tab only.
     def _download_csv(self, event) -> None:
@@ -375,6 +436,7 @@ class LabControls:
     # --- keeping in step with the loop (the app's pump thread) ----------------------------------------
     def sync(self, status: LabStatus) -> None:
         self._sync_kept()
+        self._sync_preset(status)
         text = status_html(status)
         if text != self.status_md.content:  # unchanged text is not resent
             self.status_md.content = text
@@ -393,6 +455,26 @@ class LabControls:
             if self.controller.value != status.controller:
                 self.controller.value = status.controller
             self._show_controller_groups(status.controller)
+
+    def _sync_preset(self, status: LabStatus) -> None:
+        """Once a value (or the controller) differs from the preset picked, the list says
+        'custom (from fig11)': the setting is no longer the figure's."""
+        with self._lock:
+            applied = self._preset_applied
+        if applied is None:
+            return
+        name, values, controller, before = applied
+        if status.setting <= before:
+            return  # not applied yet
+        if status.values == values and status.controller == controller:
+            if self.preset.value != name:  # back to the preset's values (a re-pick is applied anew)
+                self.preset.value = name
+            return
+        custom = f"custom (from {name})"
+        if self.preset.value != custom:
+            options = tuple(o for o in self.preset.options if not o.startswith("custom (from "))
+            self.preset.options = (options[0], custom, *options[1:])
+            self.preset.value = custom
 
     def _show_controller_groups(self, name: str) -> None:
         cls = CONTROLLERS.get(name)

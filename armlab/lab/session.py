@@ -146,5 +146,6 @@ class LabSession:
         if self.closed:
             return
         self.closed = True
+        self.controls.close()
         self.sweep.close()
         self.loop.stop()
