@@ -8,11 +8,13 @@ Skips without Chromium or Playwright, except under CI, where that is a failure.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from waiting import until as _until
 
@@ -370,4 +372,46 @@ def test_two_kept_runs_appear_by_name_in_legend_and_table(browser, lab, tmp_path
     # remove one: gone from the legend
     page.get_by_role("button", name="Remove").first.click()
     assert _until(lambda: "EPC on the less damped plant" not in _legend(page), 20)
+    page.close()
+
+
+def _screen_of(page, node: str):
+    """Where the browser draws scene node ``node`` (page pixels), from its three.js object."""
+    return page.evaluate(
+        "(n) => { const m = window.__viserMutable, o = (m.nodeRefFromName || {})[n];"
+        " if (!o || !m.camera || !m.canvas) return null; const w = new o.position.constructor();"
+        " o.getWorldPosition(w); w.project(m.camera); const r = m.canvas.getBoundingClientRect();"
+        " return [r.left + (w.x + 1) / 2 * r.width, r.top + (1 - w.y) / 2 * r.height]; }", node)
+
+
+def test_dragging_the_forearm_pulls_the_arm(browser, lab):
+    """Mouse held on the hand and moved: a spring torque pulls the arm toward the pointer (it
+    shows in the CSV's applied_torque column); released, the pull stops."""
+    page = _open(browser, lab.url)
+    loop = lab.loop
+    assert loop.wait_for(lambda s: s.playing and abs(s.snapshot.angle_deg - 75.0) < 10.0, 60)
+    hand = "/arm/body_forearm/geom_hand"
+    elbow = "/arm/body_forearm/geom_pulley"
+    assert _until(lambda: _screen_of(page, hand) is not None and _screen_of(page, elbow) is not None)
+    (hx, hy), (ex, ey) = _screen_of(page, hand), _screen_of(page, elbow)
+    held = loop.status().snapshot.angle_deg
+    page.mouse.move(hx, hy)
+    page.mouse.down()
+    # pull the hand round the elbow (on screen), 50° in small moves
+    r, phi0 = math.hypot(hx - ex, hy - ey), math.atan2(hy - ey, hx - ex)
+    for k in range(1, 21):
+        phi = phi0 + math.radians(50) * k / 20
+        page.mouse.move(ex + r * math.cos(phi), ey + r * math.sin(phi))
+        page.wait_for_timeout(50)
+    try:
+        assert loop.wait_for(lambda s: abs(s.snapshot.angle_deg - held) > 10.0, 20), \
+            (held, loop.status().snapshot.angle_deg)
+    finally:
+        page.mouse.up()
+    columns, rows = loop.run_table()
+    torque = rows[:, columns.index("applied_torque")]
+    assert np.max(np.abs(torque)) > 1.0  # the pull is in the CSV
+    loop.flush()
+    assert _until(lambda: loop.run_table()[1][-1, columns.index("applied_torque")] == 0.0, 10), \
+        "the pull did not stop at release"
     page.close()

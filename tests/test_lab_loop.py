@@ -88,7 +88,7 @@ def test_server_runs_commands_and_plots(app):
     # the CSV has the columns of `armlab run --csv` for the same controller
     columns, rows = loop.run_table()
     headless = run_trial(P.resolve({"target_deg": 40.0}), "epc", 0.01)
-    assert columns == headless.columns
+    assert columns == headless.columns + ["applied_torque"]  # the push or drag torque, N·m
     assert columns[: len(Snapshot.columns())] == Snapshot.columns()
     text = exchange.run_csv(columns, rows)
     assert text.splitlines()[0] == ",".join(columns) and len(text.splitlines()) == len(rows) + 1

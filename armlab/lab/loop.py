@@ -39,6 +39,10 @@ PULSE_RANGE = (-20.0, 20.0, 0.001, 2.0)  # N·m min, max; s min, max
 TRIAL_CHUNK = 500  # physics steps of a trial between publishes (~7 ms of CPU)
 
 TARGET_COLUMN = "lab.target_deg"  # recorded for the plots; not part of the CSV export
+TORQUE_COLUMN = "applied_torque"  # N·m on the elbow from a push or a drag (in the lab's CSV)
+DRAG_STIFFNESS = 20.0  # N·m per rad between the forearm and the pointer while dragged
+DRAG_DAMPING = 0.5  # N·m·s per rad: the pull does not swing the arm by itself
+DRAG_MAX_NM = 20.0  # as strong as the strongest push
 
 
 @dataclass(frozen=True)
@@ -155,7 +159,9 @@ class LabLoop:
         self._dropped = 0.0
         self._achieved = math.nan
         self._pace = _Pace()
-        self.record = RunRecord(Snapshot.columns() + [TARGET_COLUMN])
+        self.record = RunRecord(Snapshot.columns() + [TORQUE_COLUMN, TARGET_COLUMN])
+        self._drag_rad: float | None = None  # where the pointer pulls the forearm to, while held
+        self._torque = 0.0  # applied on the last step
         self._controller_name = ""
         self._use_controller(controller)
 
@@ -275,6 +281,14 @@ class LabLoop:
         if not (tlo <= torque_nm <= thi and dlo <= duration_s <= dhi):
             raise P.ParamError(f"pulse must be within [{tlo:g}, {thi:g}] N·m for [{dlo:g}, {dhi:g}] s")
         self._send(lambda: self._start_pulse(float(torque_nm), float(duration_s)))
+
+    def drag(self, angle_rad: float | None) -> None:
+        """Queue a pull of the forearm toward ``angle_rad`` (a spring, while the pointer holds
+        it, as MuJoCo's viewers perturb a body); None releases it."""
+        if angle_rad is not None and not math.isfinite(float(angle_rad)):
+            raise P.ParamError(f"drag angle {angle_rad} is not a finite number")
+        target = None if angle_rad is None else float(angle_rad)
+        self._send(lambda: setattr(self, "_drag_rad", target))
 
     def set_program(self, kind: str, other_deg: float = 30.0, period_s: float = 4.0) -> None:
         try:
@@ -432,7 +446,11 @@ class LabLoop:
             target = program.target_at(t - program_t0, slider_deg)
             if target != self._target:
                 self._retarget(target, snap)
-            qfrc[dof] = torque if t < pulse_end else 0.0
+            applied = torque if t < pulse_end else 0.0
+            if self._drag_rad is not None:
+                pull = DRAG_STIFFNESS * (self._drag_rad - snap.angle) - DRAG_DAMPING * snap.velocity
+                applied += max(-DRAG_MAX_NM, min(DRAG_MAX_NM, pull))
+            qfrc[dof] = self._torque = applied
             try:
                 u = ctrl.compute(snap)
             except Exception as exc:
@@ -456,7 +474,7 @@ class LabLoop:
     def _record(self, snap: Snapshot) -> None:
         sig = self._ctrl.signals() if self._signal_names else {}
         self.record.append(snap.row() + [sig.get(k, math.nan) for k in self._signal_names]
-                           + [self._target])
+                           + [self._torque, self._target])
 
     def _publish(self) -> None:
         self._version += 1
@@ -500,12 +518,14 @@ class LabLoop:
         self._signal_names = sorted(self._ctrl.signals())
         self._run_steps = 0
         self.record.clear(Snapshot.columns() + [f"ctrl.{k}" for k in self._signal_names]
-                          + [TARGET_COLUMN])
+                          + [TORQUE_COLUMN, TARGET_COLUMN])
         self._program_t0 = self.sim.time
         self._target = self._program.target_at(0.0, self._values["target_deg"])
         self._step = _Step(self.sim.time, self._values["initial_deg"], self._target)
         self._pulse = (0.0, -1.0)
         self._push = None
+        self._drag_rad = None
+        self._torque = 0.0
         self._paused_reason = ""
         self._whole_run = False
         self._record(self._snap)

@@ -231,6 +231,24 @@ class MujocoScene:
             position=tuple(centre + (max(depth, 0.0) + 0.02) * axis), cell_size=cell,
             section_size=5 * cell, cell_color=(230, 230, 230), section_color=(200, 200, 200))
 
+    # --- dragging ------------------------------------------------------------------------------
+    def on_drag(self, callback) -> None:
+        """Call ``callback(event)`` (viser's SceneNodeDragEvent) when a moving part is dragged."""
+        for g, handles in self.geoms.items():
+            if int(self.model.geom_bodyid[g]) in self.moving and hasattr(handles[0], "on_drag"):
+                handles[0].on_drag(callback)
+
+    def angle_of(self, point) -> float:
+        """The joint angle (rad) at which the moving part's direction from the hinge points at
+        ``point`` (world), measured in the plane of motion: where a pointer pulls the arm to."""
+        scratch = mujoco.MjData(self.model)
+        tip0 = self._reach(scratch, 0.0)
+        anchor, axis = scratch.xanchor[self.index.joint], scratch.xaxis[self.index.joint]
+        axis = axis / np.linalg.norm(axis)
+        d0, v = tip0 - anchor, np.asarray(point, dtype=float) - anchor
+        d0, v = d0 - np.dot(d0, axis) * axis, v - np.dot(v, axis) * axis
+        return math.atan2(float(np.dot(axis, np.cross(d0, v))), float(np.dot(d0, v)))
+
     # --- per frame -----------------------------------------------------------------------------
     def update(self, angle_rad: float, target_rad: float, activations: tuple[float, ...],
                payload_visible: bool, payload_unknown: bool = False) -> None:

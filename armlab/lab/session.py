@@ -98,6 +98,24 @@ class LabSession:
         self._plotted = (-1, -1)  # (status version, kept runs' version) last plotted
         self._live_rows = int(LIVE_WINDOW_S / (loop.dt * loop.record_every)) + 1
         self.closed = False
+        self._grab_offset: dict[int, float] = {}  # client id → pointer angle − arm angle at grab
+        self.scene.on_drag(self._on_drag)
+
+    def _on_drag(self, event) -> None:
+        """Pointer held on the arm: pull it toward the pointer (the loop applies the torque)."""
+        try:
+            if event.phase == "end":
+                self._grab_offset.pop(event.client_id, None)
+                self.loop.drag(None)
+                return
+            if event.phase == "start":
+                grabbed = self.scene.angle_of(event.start_position)
+                self._grab_offset[event.client_id] = grabbed - self.loop.status().snapshot.angle
+            offset = self._grab_offset.get(event.client_id)
+            if offset is not None:
+                self.loop.drag(self.scene.angle_of(event.end_position) - offset)
+        except Exception as exc:  # a gesture must not take the page down
+            print(f"armlab lab: drag not applied: {type(exc).__name__}: {exc}")
 
     # --- the pump thread ---------------------------------------------------------------------------
     def draw_scene(self) -> None:
