@@ -415,3 +415,32 @@ def test_dragging_the_forearm_pulls_the_arm(browser, lab):
     assert _until(lambda: loop.run_table()[1][-1, columns.index("applied_torque")] == 0.0, 10), \
         "the pull did not stop at release"
     page.close()
+
+
+def test_small_screens_keep_the_arm_and_reach_the_plots(browser, lab):
+    """800×600: the plots area starts collapsed and the arm is on screen; 390×844 (a phone):
+    the plots and metrics open from viser's bottom sheet. Space toggles Play/Pause."""
+    page = _open(browser, lab.url, viewport=(800, 600))
+    canvas = "(() => { const r = window.__viserMutable.canvas.getBoundingClientRect(); return [r.left, r.right]; })()"
+    assert _until(lambda: (lambda lr: lr[1] - lr[0] > 300)(page.evaluate(canvas)), 20), page.evaluate(canvas)
+    left, right = page.evaluate(canvas)
+    assert _until(lambda: _screen_of(page, "/arm/body_forearm/geom_hand") is not None)
+    x, y = _screen_of(page, "/arm/body_forearm/geom_hand")
+    assert left < x < right and 0 < y < 600, "the hand is not in the visible 3D view"
+    page.get_by_role("tab", name="Plots").first.wait_for(state="attached", timeout=10_000)
+    # Space (focus on no text box) toggles Play/Pause
+    playing = lab.loop.status().playing
+    page.keyboard.press("Space")
+    assert lab.loop.wait_for(lambda s: s.playing != playing, 10)
+    page.close()
+
+    phone = _open(browser, lab.url, viewport=(390, 844))
+    phone.get_by_role("button", name="Expand panel Plots").first.click()
+    phone.get_by_text("Elbow angle (deg)", exact=True).first.wait_for(timeout=10_000)
+    plot = phone.get_by_text("Elbow angle (deg)", exact=True).first
+    plot.scroll_into_view_if_needed()
+    assert plot.is_visible()
+    box = plot.bounding_box()
+    assert box and 0 <= box["x"] < 390 and 0 <= box["y"] < 844
+    assert phone.get_by_text("rise 10–90 %").first.is_visible()
+    phone.close()

@@ -19,6 +19,8 @@ element's ``onerror`` does, so an image that cannot load runs this script once p
   and tests;
 - Space toggles Play/Pause when focus is not in a text box, on a button or in a list;
   PageUp/PageDown move a focused slider by a tenth of its range;
+- below :data:`NARROW_PX` (and above viser's phone layout) collapses the plots area once, so the
+  3D arm keeps room; the plots open again from its rail;
 - watches a heartbeat the server writes every second (:data:`BEAT_ATTR`); when none arrives for
   :data:`STALE_S`, it shows "Disconnected from the lab server" across the page and in the status
   line. A reconnect replaces the page's content and the banner goes.
@@ -172,7 +174,17 @@ _SCRIPT = r"""
       s.innerHTML = '<b>%(banner)s</b> · the last state shown is not live';
     });
   }
+  function fitNarrowScreen() {  // once: below 1100 px the left (plots) area starts collapsed
+    if (A.fitted) return;
+    const buttons = Array.from(document.querySelectorAll('[aria-label="Collapse panel area"]'));
+    if (window.innerWidth >= %(narrow)d || window.innerWidth < 600) { A.fitted = true; return; }
+    if (buttons.length < 2) return;  // not built yet
+    A.fitted = true;
+    buttons.sort((a, b) => a.getBoundingClientRect().left - b.getBoundingClientRect().left)[0].click();
+    setTimeout(() => { if (document.activeElement) document.activeElement.blur(); }, 300);  // keys go to the page
+  }
   setInterval(() => {
+    fitNarrowScreen();
     nameSliders();
     nameInputs();
     const beat = document.querySelector('[%(beat)s]');
@@ -185,9 +197,12 @@ _SCRIPT = r"""
 """
 
 
+NARROW_PX = 1100  # narrower windows open with the plots area collapsed, so the arm stays in view
+
+
 def script() -> str:
     return _SCRIPT % {"stale_ms": int(STALE_S * 1000), "beat": BEAT_ATTR, "status": STATUS_CLASS,
-                      "banner": BANNER_TEXT}
+                      "banner": BANNER_TEXT, "narrow": NARROW_PX}
 
 
 def hook_html() -> str:
