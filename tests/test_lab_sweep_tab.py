@@ -51,3 +51,25 @@ def test_sweep_tab_refuses_a_grid_that_is_too_big(app):
     assert not panel.runner.state().running and panel.runner.state().total == 0
     # refused for its size, not for a value out of range
     assert told and "300 trials is more than the lab runs" in told[0]
+
+
+def test_sweep_offers_what_the_controller_uses_and_warns_about_the_rest(app):
+    panel = app.sweep
+    name1 = panel.axis_inputs[0][0]
+    offered = set(name1.options)
+    assert "gsc.kp" not in offered and not any(n.startswith(("fepc.", "gsc.", "scheme.")) for n in offered)
+    assert {"friction_loss", "antagonist_activation", "model_error.strength_pct"} <= offered  # plant, EPC
+    app.loop.set_controller("epc-gsc")
+    app.loop.flush()
+    assert until(lambda: (panel.sync() or True) and "gsc.gate_deg" in panel.axis_inputs[0][0].options, 10)
+    name1.value = "gsc.gate_deg"
+    app.loop.set_controller("epc")  # the gate no longer matters: still chosen, but said so
+    app.loop.flush()
+    assert until(lambda: (panel.sync() or True) and "no effect" in panel.warning.content, 10)
+    assert "gsc.gate_deg" in panel.warning.content and name1.value == "gsc.gate_deg"
+    told = []
+    client = SimpleNamespace(add_notification=lambda title, body, **kw: told.append(body))
+    panel.axis_inputs[0][3].value = 2
+    panel._on_button(SimpleNamespace(target=SimpleNamespace(value="Run sweep"), client=client))
+    assert told and "no effect on epc" in told[0]
+    panel.runner.cancel()

@@ -28,3 +28,20 @@ def make_controller(name: str) -> Controller:
         return CONTROLLERS[name]()
     except KeyError:
         raise ValueError(f"unknown controller '{name}'; choose from {', '.join(CONTROLLERS)}") from None
+
+
+# Parameter groups every run depends on whatever the controller: the trial, the plant and its
+# muscles (activation dynamics included), and the payload the plant carries unbeknown to EPC.
+PLANT_GROUPS = ("target", "plant", "activation", "muscle.")
+PLANT_PARAMS = ("model_error.payload_kg",)
+
+
+def parameter_matters(name: str, controller: str) -> bool:
+    """Whether parameter ``name`` can change a run of ``controller``: the plant uses it, or the
+    controller reads its group (``Controller.groups``)."""
+    from ..params import BY_NAME
+
+    group = BY_NAME[name].group
+    if name in PLANT_PARAMS or any(group == g or (g.endswith(".") and group.startswith(g)) for g in PLANT_GROUPS):
+        return True
+    return group in getattr(CONTROLLERS.get(controller), "groups", ())

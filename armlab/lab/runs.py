@@ -17,21 +17,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .. import params as P
-from ..controllers import CONTROLLERS
+from ..controllers import parameter_matters as relevant
 from ..trial import write_table
 
 MAX_KEPT = 6
 # one colour per slot, told apart from the live curves (green angle, orange/blue muscles, black target)
 COLOURS = ("#7048e8", "#e64980", "#1098ad", "#f59f00", "#5c940d", "#862e9c")
-ALWAYS_NAMED = ("target", "plant", "muscle.")  # groups whose changes name every run
 NAME_DIFFS = 3  # parameters named in a run's name; more become "+N"
-
-
-def relevant(name: str, controller: str) -> bool:
-    """Whether parameter ``name`` can change what ``controller`` does on the plant."""
-    group = P.BY_NAME[name].group
-    used = set(getattr(CONTROLLERS.get(controller), "groups", ()))
-    return group in used or any(group == g or (g.endswith(".") and group.startswith(g)) for g in ALWAYS_NAMED)
 
 
 def differences(values: dict[str, float], controller: str) -> list[tuple[str, float]]:

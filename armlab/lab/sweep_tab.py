@@ -14,6 +14,7 @@ import numpy as np
 import viser
 
 from .. import params as P
+from ..controllers import parameter_matters
 from ..sweep import METRIC_COLUMNS, Axis, draw_results
 from .gui import tell
 from .loop import LabLoop
@@ -21,6 +22,10 @@ from .sweep_runner import MAX_TRIALS, BackgroundSweep
 
 NONE = "(none)"
 METRICS = tuple(m for m in METRIC_COLUMNS if m not in ("diverged", "final_angle_deg"))
+
+
+def _names(controller: str) -> tuple[str, ...]:
+    return tuple(p.name for p in P.PARAMS if parameter_matters(p.name, controller))
 
 
 def _row_text(axes: list[Axis], metric: str, row: list) -> str:
@@ -42,11 +47,14 @@ class SweepPanel:
         # at a time, so a refresh that returns early has found the result already drawn
         self._refresh_lock = threading.RLock()
         gui = server.gui
-        names = tuple(p.name for p in P.PARAMS)
+        self._names_for = loop.status().controller  # the controller the name lists are for
+        names = _names(self._names_for)
+        first = "fepc.k_l" if "fepc.k_l" in names else "friction_loss"
         gui.add_markdown(f"Run the current controller over a grid (at most {MAX_TRIALS} trials) "
-                         "while the arm keeps running; then load the best setting.")
+                         "while the arm keeps running; then load the best setting. Only parameters "
+                         "the controller or the plant use are offered.")
         self.axis_inputs = []
-        for k, (default, lo, hi, n) in enumerate((("fepc.k_l", 0.0, 2.0, 5), (NONE, 0.0, 1.0, 1))):
+        for k, (default, lo, hi, n) in enumerate(((first, 0.0, 2.0, 5), (NONE, 0.0, 1.0, 1))):
             with gui.add_folder(f"Parameter {k + 1}"):
                 name = gui.add_dropdown("Name", (NONE, *names) if k else names,
                                         initial_value=default if default in names or default == NONE else names[0])
@@ -54,6 +62,8 @@ class SweepPanel:
                 stop = gui.add_number("To", hi, step=0.001)
                 count = gui.add_number("Points", n, min=1, max=MAX_TRIALS, step=1)
             self.axis_inputs.append((name, start, stop, count))
+            name.on_update(lambda e: self._warn())
+        self.warning = gui.add_markdown("")
         self.duration = gui.add_number("Trial length (s)", 5.0, min=0.1, max=30.0, step=0.1)
         self.metric = gui.add_dropdown("Rank by", METRICS, initial_value="settling_time_s")
         buttons = gui.add_button_group("Sweep", ("Run sweep", "Cancel"))
@@ -65,6 +75,32 @@ class SweepPanel:
         load = gui.add_button("Load into the live arm", icon=viser.Icon.ARROW_BIG_DOWN_LINES)
         load.on_click(lambda e: self._on_load(e))
         self.metric.on_update(lambda e: self._refresh(force=True))
+
+    def _idle(self) -> list[str]:
+        """The chosen parameters that cannot change a run of the current controller."""
+        controller = self.loop.status().controller
+        return [n.value for n, *_ in self.axis_inputs
+                if n.value in P.BY_NAME and not parameter_matters(n.value, controller)]
+
+    def _warn(self) -> str:
+        idle = self._idle()
+        text = (f"⚠ **{', '.join(idle)}** has no effect on `{self.loop.status().controller}`: "
+                "every point of the sweep would be the same run." if idle else "")
+        if self.warning.content != text:
+            self.warning.content = text
+        return text
+
+    def _follow_controller(self) -> None:
+        """Offer the parameters of the controller now in use (kept: a choice that no longer applies)."""
+        controller = self.loop.status().controller
+        if controller == self._names_for:
+            return
+        self._names_for = controller
+        names = _names(controller)
+        for k, (name, *_) in enumerate(self.axis_inputs):
+            keep = () if name.value in names or name.value == NONE else (name.value,)
+            name.options = ((NONE,) if k else ()) + keep + names
+        self._warn()
 
     def _axes(self) -> list[Axis]:
         axes = []
@@ -89,6 +125,9 @@ class SweepPanel:
             s = self.loop.status()
             self.runner.start(s.controller, self._axes(), s.values, float(self.duration.value))
             self._controller = s.controller
+            if self._warn():
+                tell(event.client, "Sweep started, but", self._warn().replace("**", "").replace("`", "").lstrip("⚠ "),
+                     "yellow")
         except P.ParamError as exc:
             tell(event.client, "Sweep not started", str(exc), "yellow")
             return
@@ -109,6 +148,8 @@ class SweepPanel:
 
     def sync(self) -> None:
         """Called from the app's pump thread: progress and, when rows change, the result."""
+        with self._refresh_lock:  # the tests' sync and the pump's, one at a time
+            self._follow_controller()
         self._refresh()
 
     def _refresh(self, force: bool = False) -> None:
