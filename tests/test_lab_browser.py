@@ -444,3 +444,28 @@ def test_small_screens_keep_the_arm_and_reach_the_plots(browser, lab):
     assert box and 0 <= box["x"] < 390 and 0 <= box["y"] < 844
     assert phone.get_by_text("rise 10–90 %").first.is_visible()
     phone.close()
+
+
+def test_a_lesson_runs_from_its_button_and_keeps_its_runs(browser, lab, tmp_path):
+    """Presets → Lessons → Run lesson: both sides run at full speed and are kept under their
+    labels, shown in the legend. Saves the walk-through view (static/walkthrough.png when
+    ARMLAB_SCREENSHOT is set)."""
+    from armlab.lab.lessons import BY_NAME
+
+    lesson = BY_NAME["Gated vs ungated GSC (C4)"]
+    page = _open(browser, lab.url, viewport=(1280, 800))
+    page.get_by_role("tab", name="Presets").click()
+    page.get_by_role("combobox", name="Lesson").click()
+    page.get_by_role("option", name=lesson.name, exact=True).click()
+    page.get_by_text(lesson.look_at[:40]).first.wait_for(timeout=10_000)
+    page.get_by_role("button", name="Run lesson").click()
+    labels = [side.label for side in lesson.sides]
+    assert _until(lambda: [r.name for r in lab.shared.runs.runs()] == labels, 120), lab.shared.runs.runs()
+    assert _until(lambda: all(n in _legend(page) for n in labels), 20), _legend(page)
+    page.get_by_text(f"kept {', '.join(labels)}").first.wait_for(timeout=20_000)
+    page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
+    page.wait_for_timeout(1000)
+    out = REPO / "static" / "walkthrough.png" if os.environ.get("ARMLAB_SCREENSHOT") else tmp_path / "walk.png"
+    page.screenshot(path=str(out))
+    assert out.stat().st_size > 10_000
+    page.close()
