@@ -2,7 +2,11 @@
 
 Checks that the page loads with its controls, that moving the target slider from the keyboard
 reaches the simulation, moves the arm in the browser's scene and changes the angle plot's
-data there. Saves a screenshot (static/screenshot.png when ARMLAB_SCREENSHOT is set).
+data there; and the lab as its users meet it (issue 12): the arm moves without a click, a bad
+typed value reverts and says the range, a stopped server is announced, two kept runs appear by
+name in the legends and the metrics table, a lesson runs from its button, a drag moves the arm,
+small screens keep the arm and reach the plots. Saves the comparison and walk-through views
+(static/comparison.png, static/walkthrough.png when ARMLAB_SCREENSHOT is set).
 Skips without Chromium or Playwright, except under CI, where that is a failure.
 """
 
@@ -429,6 +433,7 @@ def test_small_screens_keep_the_arm_and_reach_the_plots(browser, lab):
     assert left < x < right and 0 < y < 600, "the hand is not in the visible 3D view"
     page.get_by_role("tab", name="Plots").first.wait_for(state="attached", timeout=10_000)
     # Space (focus on no text box) toggles Play/Pause
+    assert _until(lambda: page.evaluate("document.activeElement === document.body"), 10)  # focus in no box
     playing = lab.loop.status().playing
     page.keyboard.press("Space")
     assert lab.loop.wait_for(lambda s: s.playing != playing, 10)
@@ -442,7 +447,8 @@ def test_small_screens_keep_the_arm_and_reach_the_plots(browser, lab):
     assert plot.is_visible()
     box = plot.bounding_box()
     assert box and 0 <= box["x"] < 390 and 0 <= box["y"] < 844
-    assert phone.get_by_text("rise 10–90 %").first.is_visible()
+    # the metrics table, above the plots (visible: the page also holds the desktop layout's copy)
+    assert _until(lambda: any(m.is_visible() for m in phone.get_by_text("rise 10–90 %").all()), 20)
     phone.close()
 
 

@@ -41,7 +41,7 @@ def _tabs_main(url: str, clients: int, seconds: float, seed: int) -> int:
     next_churn = time.monotonic() + CHURN_EVERY_S
     while time.monotonic() < end:
         time.sleep(1.0 / ACTIONS_PER_S)
-        ready = [t for t in tabs if t.find("Play")]
+        ready = [t for t in tabs if t.find("Play") or t.find("Pause")]  # the arm runs on arrival
         if ready:
             try:
                 pool.call(_act(rng.choice(ready), rng), timeout=10)
@@ -67,7 +67,7 @@ async def _act(tab, rng: random.Random) -> None:
     """One thing a student does: mostly a slider, sometimes a button."""
     roll = rng.random()
     if roll < 0.1:
-        await tab.click("Play")
+        await tab.click("Play" if tab.find("Play") else "Pause")
     elif roll < 0.15:
         await tab.click("Step · reset", "Reset")
     elif roll < 0.18:
