@@ -268,3 +268,13 @@ def test_a_push_gets_its_own_metrics_and_leaves_the_step_alone():
         assert loop.disturbance_metrics() is None  # a new run has had no push
     finally:
         loop.stop()
+
+
+def test_tiny_and_huge_values_are_labelled_readably():
+    from armlab.lab.gui import labelled_value, readable
+
+    assert readable(1.2e-7) == "1.2e-7" and readable(1e6) == "1e6" and readable(0.25) == "0.25"
+    gain, units = P.BY_NAME["gsc.global_gain"], P.BY_NAME["gsc.error_units_per_rad"]
+    assert labelled_value(gain, 1.2e-7).endswith("= 1.2e-7")
+    assert labelled_value(units, 1e6).endswith("= 1e6")
+    assert "=" not in labelled_value(P.BY_NAME["target_deg"], 75.0)  # the box shows 75 readably
