@@ -21,7 +21,9 @@ from ..controllers import CONTROLLERS
 from . import exchange, page_hook
 from .loop import SPEED_RANGE, TRIAL_RANGE_S, LabLoop, LabStatus
 from .program import PROGRAMS
-from .runs import MAX_KEPT, RunShelf, csv_name, table_csv
+from .runs import RunShelf, csv_name, table_csv
+from .notify import audience, send_download, tell
+from .runs_panel import KeptRunsPanel
 
 # Friendlier labels for the two parameters a newcomer touches first.
 LABELS = {"target_deg": "Target angle", "initial_deg": "Initial angle"}
@@ -87,7 +89,6 @@ class LabControls:
         # one client's (that tab only). ``runs``: the session's kept runs.
         self.server, self.loop = server, loop
         self.runs = runs if runs is not None else RunShelf()
-        self._runs_version = -1
         self._closing = threading.Event()
         # the preset picked: name, values, controller, and the loop's setting count before it applied
         self._preset_applied: tuple[str, dict, str, int] | None = None
@@ -137,7 +138,7 @@ class LabControls:
         trial = gui.add_button("Run trial", icon=viser.Icon.PLAYER_TRACK_NEXT,
                                hint="reset, simulate the whole trial at full speed, show all of it")
         trial.on_click(lambda e: self._guard(e, self.loop.run_trial, self.trial_len.value))
-        self._build_kept()
+        self.kept = KeptRunsPanel(self.server, self.loop, self.runs)
 
         with gui.add_folder("Target"):
             self._build_groups("run")
@@ -155,73 +156,6 @@ class LabControls:
             length = gui.add_slider("Pulse length (s)", min=0.01, max=2.0, step=0.01, initial_value=0.1)
             push = gui.add_button("Push the arm", icon=viser.Icon.HAND_STOP)
             push.on_click(lambda e: self._guard(e, self.loop.pulse, torque.value, length.value))
-
-    def _build_kept(self) -> None:
-        """Keep run, and a slot per kept run (name, shown, CSV, remove); empty slots hidden."""
-        gui = self.server.gui
-        keep = gui.add_button("Keep run", icon=viser.Icon.PIN,
-                              hint=f"freeze the current run to compare (up to {MAX_KEPT}); it is named by "
-                                   "its controller and what differs from the defaults")
-        keep.on_click(lambda e: self._keep(e))
-        self.slots = []
-        with gui.add_folder("Kept runs"):
-            self.kept_md = gui.add_markdown("*No kept runs: press Keep run after a trial.*")
-            for i in range(MAX_KEPT):
-                name = gui.add_text(f"Run {i + 1}", "", visible=False, hint="the run's name in legends and tables")
-                shown = gui.add_checkbox(f"Show run {i + 1}", True, visible=False)
-                acts = gui.add_button_group(f"Run {i + 1} file", ("CSV", "Remove"), visible=False)
-                name.on_update(lambda e, i=i: self._on_slot(e, i, "name"))
-                shown.on_update(lambda e, i=i: self._on_slot(e, i, "show"))
-                acts.on_click(lambda e, i=i: self._on_slot(e, i, e.target.value))
-                self.slots.append((name, shown, acts))
-
-    def _keep(self, event) -> None:
-        s = self.loop.status()
-        columns, rows = self.loop.record.table()
-        try:
-            run = self.runs.keep(columns, rows, s.controller, s.values, self.loop.step_metrics(),
-                                 self.loop.disturbance_metrics())
-        except P.ParamError as exc:
-            tell(event.client, "Not kept", str(exc), "yellow")
-            return
-        tell(event.client, "Run kept", run.name, "blue")
-
-    def _on_slot(self, event, i: int, what: str) -> None:
-        if event.client is None:  # our own sync
-            return
-        runs = self.runs.runs()
-        if i >= len(runs):
-            return
-        run = runs[i]
-        name, shown, _ = self.slots[i]
-        if what == "name":
-            self.runs.rename(run.key, name.value)
-        elif what == "show":
-            self.runs.show(run.key, shown.value)
-        elif what == "Remove":
-            self.runs.remove(run.key)
-        elif what == "CSV":
-            _send_download(event.client, run.file_name(), run.csv().encode())
-
-    def _sync_kept(self) -> None:
-        if self.runs.version == self._runs_version:
-            return
-        self._runs_version = self.runs.version
-        runs = self.runs.runs()
-        for i, (name, shown, acts) in enumerate(self.slots):
-            run = runs[i] if i < len(runs) else None
-            for h in (name, shown, acts):
-                h.visible = run is not None
-            if run is None:
-                continue
-            if name.value != run.name:
-                name.value = run.name
-            if shown.value != run.visible:
-                shown.value = run.visible
-        text = (f"{len(runs)} of {MAX_KEPT} kept; their names are the legends' and the metrics table's."
-                if runs else "*No kept runs: press Keep run after a trial.*")
-        if self.kept_md.content != text:
-            self.kept_md.content = text
 
     def _build_controller(self, current: str) -> None:
         gui = self.server.gui
@@ -405,11 +339,11 @@ class LabControls:
         columns, rows = self.loop.record.table()
         text = table_csv(columns, rows, s.controller, s.values, self.loop.step_metrics(),
                          self.loop.disturbance_metrics())
-        _send_download(event.client, csv_name(s.controller, time.time()), text.encode())
+        send_download(event.client, csv_name(s.controller, time.time()), text.encode())
 
     def _download_json(self, event) -> None:
         s = self.loop.status()
-        _send_download(event.client, "armlab-params.json", exchange.params_json(s.values, s.controller).encode())
+        send_download(event.client, "armlab-params.json", exchange.params_json(s.values, s.controller).encode())
 
     def _upload(self, event) -> None:
         """Parse in memory and queue the setting; the file never touches the disk."""
@@ -435,7 +369,7 @@ class LabControls:
 
     # --- keeping in step with the loop (the app's pump thread) ----------------------------------------
     def sync(self, status: LabStatus) -> None:
-        self._sync_kept()
+        self.kept.sync()
         self._sync_preset(status)
         text = status_html(status)
         if text != self.status_md.content:  # unchanged text is not resent
@@ -487,28 +421,6 @@ class LabControls:
         color = {"error": "red", "warning": "yellow"}.get(kind, "blue")
         for client in audience(self.server):
             tell(client, title, body, color)
-
-
-def tell(client, title: str, body: str, color: str) -> None:
-    """A notification for one tab (none when ``client`` is None); red ones stay until closed."""
-    if client is not None:
-        client.add_notification(title, body, color=color, auto_close_seconds=None if color == "red" else 6.0)
-
-
-def _send_download(client, filename: str, content: bytes) -> None:
-    if client is None:
-        return
-    try:
-        client.send_file_download(filename, content, save_immediately=True)
-    except Exception as exc:  # the tab closed mid-download: nobody to send it to
-        print(f"armlab lab: download {filename} not sent: {type(exc).__name__}: {exc}")
-
-
-def audience(target) -> list:
-    """The browser tabs that see ``target``: every client of a server, or the one client."""
-    if isinstance(target, viser.ViserServer):
-        return list(target.get_clients().values())
-    return [target]
 
 
 def readable(v: float) -> str:

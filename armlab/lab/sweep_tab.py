@@ -16,7 +16,7 @@ import viser
 from .. import params as P
 from ..controllers import parameter_matters
 from ..sweep import METRIC_COLUMNS, Axis, draw_results
-from .gui import tell
+from .notify import tell
 from .loop import LabLoop
 from .sweep_runner import MAX_TRIALS, BackgroundSweep
 
