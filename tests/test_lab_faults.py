@@ -36,7 +36,8 @@ def pool():
 
 @pytest.fixture
 def sandbox():
-    app = LabApp(port=0, controller="epc", mode="sandbox", max_sessions=3).start()
+    # paused on arrival: these tests check that one tab's Play reaches only its own arm
+    app = LabApp(port=0, controller="epc", mode="sandbox", max_sessions=3, autoplay=False).start()
     yield app
     app.stop()
 
@@ -251,7 +252,9 @@ def test_bad_uploads_are_refused_and_the_setting_stays(pool, sandbox):
     assert "64 KB" in huge
     pool.call(tab.upload("Upload parameters (JSON)", "good.json", b'{"target_deg": 50}'))
     assert s.loop.wait_for(lambda st: st.values["target_deg"] == 50.0, 10)
-    assert _until(lambda: "Parameters loaded" in _titles(tab))
+    assert _until(lambda: "good.json accepted" in _titles(tab))
+    said = dict(tab.state.notifications)["good.json accepted"]
+    assert "1 changed" in said and "target_deg 75 → 50" in said  # one notice, saying what changed
 
 
 def test_a_failing_controller_pauses_only_its_session(pool, sandbox, monkeypatch):
@@ -281,9 +284,13 @@ def test_downloads_serve_only_the_asking_sessions_data(pool, sandbox):
         assert s.loop.wait_for(lambda st: st.whole_run and not st.trial_running, 60)
     pool.call(a.click("Download run (CSV)"))
     pool.call(a.click("Download parameters (JSON)"))
-    assert _until(lambda: {"armlab-run.csv", "armlab-params.json"} <= set(a.state.downloads))
+    def csv_name():
+        return next((n for n in a.state.downloads if n.startswith("armlab-epc-") and n.endswith(".csv")), None)
+    assert _until(lambda: csv_name() and "armlab-params.json" in a.state.downloads)
     assert json.loads(a.state.downloads["armlab-params.json"])["values"]["target_deg"] == 40.0
-    csv_a = a.state.downloads["armlab-run.csv"].decode()
+    text = a.state.downloads[csv_name()].decode()
+    assert "# param target_deg = 40 deg\n" in text  # the file says which run it is
+    csv_a = "".join(line for line in text.splitlines(keepends=True) if not line.startswith("# "))
     assert csv_a == exchange.run_csv(*sa.loop.run_table())
     assert csv_a != exchange.run_csv(*sb.loop.run_table())
     assert not b.state.downloads  # nothing was sent to the other tab

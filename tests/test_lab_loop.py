@@ -11,6 +11,7 @@ import json
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from armlab import params as P
@@ -75,15 +76,19 @@ def test_server_runs_commands_and_plots(app):
     assert metrics is not None
     assert metrics["final_angle_deg"] == pytest.approx(loop.status().snapshot.angle_deg, abs=0.1)
 
-    # keep as baseline: frozen curves overlay the next run
-    loop.keep_baseline()
-    loop.flush()
-    assert loop.baseline() is not None and len(loop.baseline()["time"]) > 100
+    # keep the run: it is named, and its curve is drawn under that name beside the live one
+    columns, rows = loop.record.table()
+    kept = app.shared.runs.keep(columns, rows, "epc", loop.status().values, loop.step_metrics())
+    assert kept.name.startswith("epc · ") and "target_deg=40" in kept.name
+    assert _wait(lambda: kept.name in [s.get("label") for s in app.plots.handles["angle"].series])
+    assert app.plots.curve("angle", kept.name)[-1] == pytest.approx(np.degrees(rows[-1, columns.index("angle")]))
+    text = kept.csv()
+    assert text.startswith("# armlab run: epc") and "# param target_deg = 40 deg" in text
 
     # the CSV has the columns of `armlab run --csv` for the same controller
     columns, rows = loop.run_table()
     headless = run_trial(P.resolve({"target_deg": 40.0}), "epc", 0.01)
-    assert columns == headless.columns
+    assert columns == headless.columns + ["applied_torque"]  # the push or drag torque, N·m
     assert columns[: len(Snapshot.columns())] == Snapshot.columns()
     text = exchange.run_csv(columns, rows)
     assert text.splitlines()[0] == ",".join(columns) and len(text.splitlines()) == len(rows) + 1
@@ -206,6 +211,12 @@ def test_scene_draws_another_model_in_the_same_naming(tmp_path):
         assert np.abs(np.array(forearm.wxyz) - before).max() > 0.1
         payload_geom = model.geom("payload").id
         assert all(h.visible for h in scene.geoms[payload_geom])
+        # a payload EPC is not told about is drawn in its own colour, never the target ghost's
+        from armlab.lab.scene import GHOST_RGB, UNKNOWN_PAYLOAD_RGB
+        known = tuple(scene.geoms[payload_geom][0].color)
+        scene.update(1.2, 1.0, (0.1, 0.9), payload_visible=True, payload_unknown=True)
+        unknown = tuple(scene.geoms[payload_geom][0].color)
+        assert unknown == UNKNOWN_PAYLOAD_RGB and unknown != known and unknown != tuple(GHOST_RGB)
         assert len(scene.tendons) == model.ntendon
         loop = LabLoop(model_path=path).start()  # the simulation takes the same file
         loop.play()
@@ -267,3 +278,36 @@ def test_the_lab_shows_when_the_pid_acts_and_what_it_adds(app):
     assert flag[0] == 0.0 and set(flag.tolist()) == {0.0, 1.0}
     assert len(flag) == len(band) and (flag == (band > 0)).all()
     assert app.plots.curve("drive", "PID term") == pytest.approx(pid) and pid[-1] != 0.0
+
+
+def test_a_push_gets_its_own_metrics_and_leaves_the_step_alone():
+    loop = LabLoop(controller="epc").start()
+    try:
+        loop.step(4000)  # 4 s at once, unpaced: the machine's load does not matter
+        loop.flush(60)
+        before = loop.step_metrics()
+        assert loop.disturbance_metrics() is None
+        loop.pulse(-15.0, 0.2)
+        loop.step(4000)
+        loop.flush(60)
+        push = loop.disturbance_metrics()
+        assert push is not None and push["peak_deviation_deg"] > 1.0
+        after = loop.step_metrics()
+        # the step's metrics stop where the push began: the knock shows in the push's own numbers
+        assert after["overshoot_pct"] == pytest.approx(before["overshoot_pct"], abs=1.0)
+        assert after["oscillations"] == before["oscillations"]
+        loop.reset()
+        loop.flush()
+        assert loop.disturbance_metrics() is None  # a new run has had no push
+    finally:
+        loop.stop()
+
+
+def test_tiny_and_huge_values_are_labelled_readably():
+    from armlab.lab.gui import labelled_value, readable
+
+    assert readable(1.2e-7) == "1.2e-7" and readable(1e6) == "1e6" and readable(0.25) == "0.25"
+    gain, units = P.BY_NAME["gsc.global_gain"], P.BY_NAME["gsc.error_units_per_rad"]
+    assert labelled_value(gain, 1.2e-7).endswith("= 1.2e-7")
+    assert labelled_value(units, 1e6).endswith("= 1e6")
+    assert "=" not in labelled_value(P.BY_NAME["target_deg"], 75.0)  # the box shows 75 readably

@@ -57,6 +57,8 @@ def register_cli(subparsers) -> None:
                         "sandbox: every browser tab its own arm, controls and plots")
     p.add_argument("--max-sessions", type=int, default=40,
                    help="sandbox mode: tabs served at once; the next one is told the lab is full (default 40)")
+    p.add_argument("--paused", action="store_true",
+                   help="the arm waits for Play (default: it runs as soon as a page opens)")
     p.set_defaults(func=cmd_serve, sets=[])
 
 
@@ -82,7 +84,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         return _fail(port_taken_message(asked))
     port = DEFAULT_PORT if asked is None else asked
     app = LabApp(host=args.host, port=port, values=values, controller=controller, model_path=args.model,
-                 mode=args.mode, max_sessions=args.max_sessions)
+                 mode=args.mode, max_sessions=args.max_sessions, autoplay=not args.paused)
     if port and app.port != port:  # viser moves to the next free port by itself
         if asked:  # taken between our check and viser's bind
             app.stop()

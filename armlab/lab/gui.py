@@ -7,9 +7,11 @@ what happened from the loop's status (see :meth:`LabControls.sync`).
 
 from __future__ import annotations
 
+import html
 import math
-import sys
+import re
 import threading
+import time
 from pathlib import Path
 
 import viser
@@ -17,9 +19,12 @@ import viser
 from .. import params as P
 from ..controllers import CONTROLLERS
 from ..controllers.gsc import BANDS
-from . import exchange
-from .loop import SPEED_RANGE, LabLoop, LabStatus
+from . import exchange, page_hook
+from .loop import SPEED_RANGE, TRIAL_RANGE_S, LabLoop, LabStatus
 from .program import PROGRAMS
+from .runs import RunShelf, csv_name, table_csv
+from .notify import audience, send_download, tell
+from .runs_panel import KeptRunsPanel
 
 # Friendlier labels for the two parameters a newcomer touches first.
 LABELS = {"target_deg": "Target angle", "initial_deg": "Initial angle"}
@@ -79,19 +84,25 @@ def load_help(static_dir: Path) -> str:
 class LabControls:
     """Builds the control panel and keeps it in step with the loop."""
 
-    def __init__(self, server: viser.ViserServer | viser.ClientHandle, loop: LabLoop, static_dir: Path):
+    def __init__(self, server: viser.ViserServer | viser.ClientHandle, loop: LabLoop, static_dir: Path,
+                 runs: RunShelf | None = None):
         # ``server``: where the panel is built — the server's GUI (shared by every browser) or
-        # one client's (that tab only).
+        # one client's (that tab only). ``runs``: the session's kept runs.
         self.server, self.loop = server, loop
+        self.runs = runs if runs is not None else RunShelf()
+        self._closing = threading.Event()
+        # the preset picked: name, values, controller, and the loop's setting count before it applied
+        self._preset_applied: tuple[str, dict, str, int] | None = None
         status = loop.status()
         self.shown: dict[str, float] = dict(status.values)  # what the sliders say
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # reverting a refused value re-enters _on_param
         self._setting = status.setting
         self.params: dict[str, viser.GuiInputHandle] = {}
         self.folders: dict[str, viser.GuiFolderHandle] = {}
         gui = server.gui
 
-        self.status_md = gui.add_markdown("")
+        # html, not markdown: the page script marks it "disconnected" when the server is gone
+        self.status_md = gui.add_html("")
         tabs = gui.add_tab_group()
         with tabs.add_tab("Run", viser.Icon.PLAYER_PLAY):
             self._build_run()
@@ -104,6 +115,7 @@ class LabControls:
                 self._build_groups("plant")
         with tabs.add_tab("Presets", viser.Icon.FILE):
             self._build_presets()
+            self._build_lessons()
             self._build_files()
         with tabs.add_tab("Help", viser.Icon.HELP):
             gui.add_markdown(load_help(static_dir))
@@ -122,11 +134,12 @@ class LabControls:
                                hint="simulated seconds per wall-clock second")
         speed.on_update(lambda e: self._guard(e, self.loop.set_speed, speed.value))
         self.trial_len = gui.add_number("Trial length (s)", 5.0, min=0.1, max=120.0, step=0.1)
+        self._kept_trial_len = 5.0
+        self.trial_len.on_update(lambda e: self._on_trial_len(e))
         trial = gui.add_button("Run trial", icon=viser.Icon.PLAYER_TRACK_NEXT,
                                hint="reset, simulate the whole trial at full speed, show all of it")
         trial.on_click(lambda e: self._guard(e, self.loop.run_trial, self.trial_len.value))
-        base = gui.add_button_group("Baseline", ("Keep as baseline", "Clear"))
-        base.on_click(lambda e: self.loop.keep_baseline() if e.target.value != "Clear" else self.loop.clear_baseline())
+        self.kept = KeptRunsPanel(self.server, self.loop, self.runs)
 
         with gui.add_folder("Target"):
             self._build_groups("run")
@@ -171,7 +184,7 @@ class LabControls:
         step = p.resolution
         value = self.shown.get(p.name, p.default)
         h = self.server.gui.add_slider(
-            param_label(p), min=p.lo, max=p.hi, step=step, initial_value=value,
+            labelled_value(p, value), min=p.lo, max=p.hi, step=step, initial_value=value,
             # a choice's stops are named (gate mode: settle, error, ungated)
             marks=tuple(enumerate(p.choices)) if p.choices else ((p.lo, f"{p.lo:g}"), (p.hi, f"{p.hi:g}")),
             hint=f"{p.name}: {p.description}. Range {p.range_text} {p.unit}.",
@@ -188,6 +201,57 @@ class LabControls:
                                            hint="the paper's figures: applies all values and restarts")
             self.preset_md = gui.add_markdown("Pick a preset to load a figure's setting.")
             self.preset.on_update(lambda e: self._on_preset(e, presets))
+
+    def _build_lessons(self) -> None:
+        from .lessons import LESSONS
+
+        gui = self.server.gui
+        with gui.add_folder("Lessons"):
+            names = tuple(lesson.name for lesson in LESSONS)
+            self.lesson = gui.add_dropdown("Lesson", names, initial_value=names[0],
+                                           hint="runs each side as a full-speed trial and keeps it as a named run")
+            self.lesson_md = gui.add_markdown("")
+            go = gui.add_button("Run lesson", icon=viser.Icon.BOOK)
+            self.lesson.on_update(lambda e: self._show_lesson())
+            self._show_lesson()
+            go.on_click(lambda e: self._start_lesson(e))
+        self._lesson_thread: threading.Thread | None = None
+
+    def _show_lesson(self) -> None:
+        from .lessons import BY_NAME
+
+        lesson = BY_NAME.get(self.lesson.value)
+        if lesson is not None:
+            sides = " vs ".join(side.label for side in lesson.sides)
+            self.lesson_md.content = f"**{sides}** ({lesson.duration_s:g} s each). Look at: *{lesson.look_at}*"
+
+    def _start_lesson(self, event) -> None:
+        from .lessons import BY_NAME, run_lesson
+
+        lesson = BY_NAME.get(self.lesson.value)
+        if lesson is None:
+            return
+        with self._lock:
+            if self._lesson_thread is not None and self._lesson_thread.is_alive():
+                tell(event.client, "Lesson running", "wait for it to finish", "yellow")
+                return
+
+            def work(client=event.client):
+                try:
+                    kept = run_lesson(lesson, self.loop, self.runs, stop=self._closing)
+                except P.ParamError as exc:
+                    tell(client, "Lesson stopped", str(exc), "red")
+                    return
+                if kept:
+                    tell(client, lesson.name, f"kept {', '.join(kept)}. Look at: {lesson.look_at}", "green")
+
+            self._lesson_thread = threading.Thread(target=work, name="armlab-lesson", daemon=True)
+            self._lesson_thread.start()
+        tell(event.client, lesson.name, f"running {len(lesson.sides)} trials at full speed…", "blue")
+
+    def close(self) -> None:
+        """Stop a running lesson before its next side (the session is closing)."""
+        self._closing.set()
 
     def _build_files(self) -> None:
         gui = self.server.gui
@@ -213,17 +277,39 @@ class LabControls:
         # Read and queue under one lock: callbacks run in a pool, out of order, and one that
         # read an older value must not queue it after the newest (a slider storm showed it).
         with self._lock:
-            value = float(self.params[name].value)
+            handle = self.params[name]
+            value = handle.value
             if self.shown.get(name) == value:  # our own sync assignment, or no change
                 return
+            try:
+                value = self.loop.set_param(name, value)
+            except P.ParamError as exc:  # not applied: the box goes back to the applied value
+                handle.value = self.shown[name]
+                tell(event.client, "Not applied", str(exc), "yellow")
+                return
             self.shown[name] = value
-            self._guard(event, self.loop.set_param, name, value)
+        self._relabel(name, value)
+
+    def _relabel(self, name: str, value: float) -> None:
+        text = labelled_value(P.BY_NAME[name], value)
+        if self.params[name].label != text:
+            self.params[name].label = text
 
     def _on_controller(self, event) -> None:
         name = self.controller.value
         self._show_controller_groups(name)
         if event.client is not None:  # a user's choice, not a sync
             self._guard(event, self.loop.set_controller, name)
+
+    def _on_trial_len(self, event) -> None:
+        """A typed trial length outside its range is not kept: the box goes back, the notice says why."""
+        lo, hi = TRIAL_RANGE_S
+        v = self.trial_len.value
+        if lo <= v <= hi:
+            self._kept_trial_len = v
+        elif event.client is not None:
+            self.trial_len.value = self._kept_trial_len
+            tell(event.client, "Not applied", f"trial length {v:g} s is outside [{lo:g}, {hi:g}] s", "yellow")
 
     def _toggle_play(self) -> None:
         if self.loop.status().playing:
@@ -235,22 +321,31 @@ class LabControls:
         name = self.preset.value
         if name not in presets or event.client is None:
             return
+        with self._lock:
+            self._preset_applied = None  # until this one is applied
         preset = presets[name]
+        setting = self.loop.status().setting
         try:
             self.loop.set_params(dict(preset.values), preset.controller)
         except P.ParamError as exc:
             tell(event.client, "Preset not applied", str(exc), "red")
             return
         self.preset_md.content = f"**{name}** — {preset.summary}\n\n{preset.why}"
+        with self._lock:
+            self._preset_applied = (name, P.resolve(preset.values), preset.controller or self.loop.status().controller,
+                                    setting)
 
     # Downloads: built in memory from this panel's own loop, sent to the asking tab only.
     def _download_csv(self, event) -> None:
-        columns, rows = self.loop.run_table()
-        _send_download(event.client, "armlab-run.csv", exchange.run_csv(columns, rows).encode())
+        s = self.loop.status()
+        columns, rows = self.loop.record.table()
+        text = table_csv(columns, rows, s.controller, s.values, self.loop.step_metrics(),
+                         self.loop.disturbance_metrics())
+        send_download(event.client, csv_name(s.controller, time.time()), text.encode())
 
     def _download_json(self, event) -> None:
         s = self.loop.status()
-        _send_download(event.client, "armlab-params.json", exchange.params_json(s.values, s.controller).encode())
+        send_download(event.client, "armlab-params.json", exchange.params_json(s.values, s.controller).encode())
 
     def _upload(self, event) -> None:
         """Parse in memory and queue the setting; the file never touches the disk."""
@@ -258,18 +353,27 @@ class LabControls:
         name = str(file.name)[:80]
         try:
             values, controller = exchange.parse_params_json(file.content, set(CONTROLLERS))
-            self.loop.set_params({**self.loop.status().values, **values}, controller)
+            current = self.loop.status()
+            self.loop.set_params({**current.values, **values}, controller)
         except P.ParamError as exc:
             tell(event.client, f"{name} refused", str(exc), "red")
             return
         except Exception as exc:  # whatever a file holds, it must not reach further than a message
             tell(event.client, f"{name} refused", f"unreadable: {type(exc).__name__}", "red")
             return
-        tell(event.client, "Parameters loaded", f"{len(values)} values from {name}", "green")
+        changed = [f"{k} {readable(current.values[k])} → {readable(v)}" for k, v in values.items()
+                   if current.values.get(k) != v]
+        if controller and controller != current.controller:
+            changed.insert(0, f"controller {current.controller} → {controller}")
+        what = ("; ".join(changed[:6]) + (f"; and {len(changed) - 6} more" if len(changed) > 6 else "")
+                if changed else "nothing differed from the current setting")
+        tell(event.client, f"{name} accepted", f"{len(changed)} changed: {what}. The run restarts.", "green")
 
     # --- keeping in step with the loop (the app's pump thread) ----------------------------------------
     def sync(self, status: LabStatus) -> None:
-        text = status_text(status)
+        self.kept.sync()
+        self._sync_preset(status)
+        text = status_html(status)
         if text != self.status_md.content:  # unchanged text is not resent
             self.status_md.content = text
         if (self.play_btn.label == "Pause") != status.playing:
@@ -283,9 +387,30 @@ class LabControls:
             for name, v in changed.items():
                 if name in self.params:
                     self.params[name].value = v
+                    self._relabel(name, v)
             if self.controller.value != status.controller:
                 self.controller.value = status.controller
             self._show_controller_groups(status.controller)
+
+    def _sync_preset(self, status: LabStatus) -> None:
+        """Once a value (or the controller) differs from the preset picked, the list says
+        'custom (from fig11)': the setting is no longer the figure's."""
+        with self._lock:
+            applied = self._preset_applied
+        if applied is None:
+            return
+        name, values, controller, before = applied
+        if status.setting <= before:
+            return  # not applied yet
+        if status.values == values and status.controller == controller:
+            if self.preset.value != name:  # back to the preset's values (a re-pick is applied anew)
+                self.preset.value = name
+            return
+        custom = f"custom (from {name})"
+        if self.preset.value != custom:
+            options = tuple(o for o in self.preset.options if not o.startswith("custom (from "))
+            self.preset.options = (options[0], custom, *options[1:])
+            self.preset.value = custom
 
     def _show_controller_groups(self, name: str) -> None:
         cls = CONTROLLERS.get(name)
@@ -300,26 +425,26 @@ class LabControls:
             tell(client, title, body, color)
 
 
-def tell(client, title: str, body: str, color: str) -> None:
-    """A notification for one tab (none when ``client`` is None); red ones stay until closed."""
-    if client is not None:
-        client.add_notification(title, body, color=color, auto_close_seconds=None if color == "red" else 6.0)
+def readable(v: float) -> str:
+    """1.2e-7 and 1e6 rather than 0.00000012 and 1000000: %g without padded exponents."""
+    return re.sub(r"e([+-])0*(\d)", lambda m: "e" + ("-" if m[1] == "-" else "") + m[2], f"{v:.4g}")
 
 
-def _send_download(client, filename: str, content: bytes) -> None:
-    if client is None:
-        return
-    try:
-        client.send_file_download(filename, content, save_immediately=True)
-    except Exception as exc:  # the tab closed mid-download: nobody to send it to
-        print(f"armlab lab: download {filename} not sent: {type(exc).__name__}: {exc}", file=sys.stderr)
+def labelled_value(p: P.Param, value: float) -> str:
+    """The slider label; for a value the slider's small box cannot show readably (tiny or huge
+    numbers) the label carries it, e.g. 'Global gain (1/unit) = 1.2e-7'."""
+    v = abs(float(value))
+    if v and (v < 1e-3 or v >= 1e4):
+        return f"{param_label(p)} = {readable(value)}"
+    return param_label(p)
 
 
-def audience(target) -> list:
-    """The browser tabs that see ``target``: every client of a server, or the one client."""
-    if isinstance(target, viser.ViserServer):
-        return list(target.get_clients().values())
-    return [target]
+def status_html(s: LabStatus) -> str:
+    """:func:`status_text` as the HTML the status line shows (marked for the page script)."""
+    text = html.escape(status_text(s))
+    text = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
+    text = re.sub(r"`(.+?)`", r"<code>\1</code>", text)
+    return f'<div class="{page_hook.STATUS_CLASS}" style="padding:0 0.75em">{text.replace(chr(10) * 2, "<br>")}</div>'
 
 
 def status_text(s: LabStatus) -> str:

@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import params as P
 from ..controllers import CONTROLLERS, make_controller
-from ..metrics import step_info
+from ..metrics import disturbance_info, step_info
 from ..plant import plant_values  # the plant also carries the payload EPC is not told about
 from ..sim import ArmSim, Snapshot
 from .program import TargetProgram
@@ -39,6 +39,10 @@ PULSE_RANGE = (-20.0, 20.0, 0.001, 2.0)  # N·m min, max; s min, max
 TRIAL_CHUNK = 500  # physics steps of a trial between publishes (~7 ms of CPU)
 
 TARGET_COLUMN = "lab.target_deg"  # recorded for the plots; not part of the CSV export
+TORQUE_COLUMN = "applied_torque"  # N·m on the elbow from a push or a drag (in the lab's CSV)
+DRAG_STIFFNESS = 20.0  # N·m per rad between the forearm and the pointer while dragged
+DRAG_DAMPING = 0.5  # N·m·s per rad: the pull does not swing the arm by itself
+DRAG_MAX_NM = 20.0  # as strong as the strongest push
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,15 @@ class _Step:
     start_s: float
     initial_deg: float
     target_deg: float
+
+
+@dataclass(frozen=True)
+class _Push:
+    """A torque pulse being answered: when it ran and the angle it pushed the arm away from."""
+
+    start_s: float
+    end_s: float
+    reference_deg: float
 
 
 @dataclass
@@ -140,15 +153,16 @@ class LabLoop:
         self._program = TargetProgram()
         self._program_t0 = 0.0
         self._pulse = (0.0, -1.0)  # torque N·m, end time s
+        self._push: _Push | None = None  # the last pulse of this run, for its own metrics
         self._steps = 0
         self._version = 0
         self._setting = 0
         self._dropped = 0.0
         self._achieved = math.nan
         self._pace = _Pace()
-        self.record = RunRecord(Snapshot.columns() + [TARGET_COLUMN])
-        self._baseline: dict[str, np.ndarray] | None = None
-        self._baseline_lock = threading.Lock()
+        self.record = RunRecord(Snapshot.columns() + [TORQUE_COLUMN, TARGET_COLUMN])
+        self._drag_rad: float | None = None  # where the pointer pulls the forearm to, while held
+        self._torque = 0.0  # applied on the last step
         self._controller_name = ""
         self._use_controller(controller)
 
@@ -269,6 +283,14 @@ class LabLoop:
             raise P.ParamError(f"pulse must be within [{tlo:g}, {thi:g}] N·m for [{dlo:g}, {dhi:g}] s")
         self._send(lambda: self._start_pulse(float(torque_nm), float(duration_s)))
 
+    def drag(self, angle_rad: float | None) -> None:
+        """Queue a pull of the forearm toward ``angle_rad`` (a spring, while the pointer holds
+        it, as MuJoCo's viewers perturb a body); None releases it."""
+        if angle_rad is not None and not math.isfinite(float(angle_rad)):
+            raise P.ParamError(f"drag angle {angle_rad} is not a finite number")
+        target = None if angle_rad is None else float(angle_rad)
+        self._send(lambda: setattr(self, "_drag_rad", target))
+
     def set_program(self, kind: str, other_deg: float = 30.0, period_s: float = 4.0) -> None:
         try:
             program = TargetProgram(kind, float(other_deg), float(period_s))
@@ -276,12 +298,6 @@ class LabLoop:
             raise P.ParamError(str(exc)) from None
         P.check_value("target_deg", other_deg)
         self._send(lambda: self._set_program(program))
-
-    def keep_baseline(self) -> None:
-        self._send(self._keep_baseline)
-
-    def clear_baseline(self) -> None:
-        self._send(self._clear_baseline)
 
     # --- reading (any thread) --------------------------------------------------------------------
     def status(self) -> LabStatus:
@@ -295,11 +311,6 @@ class LabLoop:
             except queue.Empty:
                 return out
 
-    def baseline(self) -> dict[str, np.ndarray] | None:
-        """The frozen run kept for comparison: column name → array (a shared read-only copy)."""
-        with self._baseline_lock:
-            return self._baseline
-
     def run_table(self) -> tuple[list[str], np.ndarray]:
         """The current run as ``armlab run --csv`` has it: (columns, rows), one row per 10 ms."""
         columns, rows = self.record.table()
@@ -308,16 +319,32 @@ class LabLoop:
 
     def step_metrics(self) -> dict | None:
         """DESIGN §4 metrics of the step being answered now, or None (no step to measure)."""
-        step, status = self._step, self._status
+        step, status, push = self._step, self._status, self._push
         if status.program.kind == "sine":
             return None
         _, rows = self.record.since("time", step.start_s, ("time", "angle"))
+        if push is not None and push.start_s >= step.start_s:  # a push is measured on its own
+            rows = rows[rows[:, 0] < push.start_s]
         if len(rows) < 3:
             return None
         t = rows[:, 0] - step.start_s
         q = np.degrees(rows[:, 1])
         try:
             return step_info(t, q, step.target_deg, step.initial_deg)
+        except Exception:  # a metric must never take the UI down
+            return None
+
+    def disturbance_metrics(self) -> dict | None:
+        """Peak deviation and recovery time of the last push of this run, or None (no push)."""
+        push = self._push
+        if push is None:
+            return None
+        _, rows = self.record.since("time", push.start_s, ("time", "angle"))
+        if len(rows) < 2:
+            return None
+        try:
+            return disturbance_info(rows[:, 0], np.degrees(rows[:, 1]), push.start_s, push.end_s,
+                                    push.reference_deg)
         except Exception:  # a metric must never take the UI down
             return None
 
@@ -420,7 +447,11 @@ class LabLoop:
             target = program.target_at(t - program_t0, slider_deg)
             if target != self._target:
                 self._retarget(target, snap)
-            qfrc[dof] = torque if t < pulse_end else 0.0
+            applied = torque if t < pulse_end else 0.0
+            if self._drag_rad is not None:
+                pull = DRAG_STIFFNESS * (self._drag_rad - snap.angle) - DRAG_DAMPING * snap.velocity
+                applied += max(-DRAG_MAX_NM, min(DRAG_MAX_NM, pull))
+            qfrc[dof] = self._torque = applied
             try:
                 u = ctrl.compute(snap)
             except Exception as exc:
@@ -444,7 +475,7 @@ class LabLoop:
     def _record(self, snap: Snapshot) -> None:
         sig = self._ctrl.signals() if self._signal_names else {}
         self.record.append(snap.row() + [sig.get(k, math.nan) for k in self._signal_names]
-                           + [self._target])
+                           + [self._torque, self._target])
 
     def _publish(self) -> None:
         self._version += 1
@@ -489,11 +520,14 @@ class LabLoop:
         self._signal_names = sorted(self._ctrl.signals())
         self._run_steps = 0
         self.record.clear(Snapshot.columns() + [f"ctrl.{k}" for k in self._signal_names]
-                          + [TARGET_COLUMN])
+                          + [TORQUE_COLUMN, TARGET_COLUMN])
         self._program_t0 = self.sim.time
         self._target = self._program.target_at(0.0, self._values["target_deg"])
         self._step = _Step(self.sim.time, self._values["initial_deg"], self._target)
         self._pulse = (0.0, -1.0)
+        self._push = None
+        self._drag_rad = None
+        self._torque = 0.0
         self._paused_reason = ""
         self._whole_run = False
         self._record(self._snap)
@@ -552,6 +586,7 @@ class LabLoop:
 
     def _start_pulse(self, torque: float, duration: float) -> None:
         self._pulse = (torque, self.sim.time + duration)
+        self._push = _Push(self.sim.time, self.sim.time + duration, self._snap.angle_deg)
 
     def _trial(self, duration: float) -> None:
         """Reset, then simulate ``duration`` s without pacing, in chunks (see :meth:`work`)."""
@@ -578,15 +613,6 @@ class LabLoop:
         if not self.sim.diverged and not self._paused_reason:
             self._events.put(LabEvent("info", "Trial done", f"{self._trial_s:g} s simulated; curves show the whole trial."))
         self._publish()
-
-    def _keep_baseline(self) -> None:
-        columns, rows = self.record.table()
-        with self._baseline_lock:
-            self._baseline = {c: rows[:, i].copy() for i, c in enumerate(columns)}
-
-    def _clear_baseline(self) -> None:
-        with self._baseline_lock:
-            self._baseline = None
 
 
 DRAIN_BUDGET_S = 0.005  # a grouped loop's commands per turn: a slider storm stalls no other session
