@@ -216,7 +216,8 @@ def test_sandbox_gives_each_browser_tab_its_own_arm(browser):
         pages.append(full)
         pages.pop(0).close()  # a closed tab frees its session
         assert _until(lambda: len(app.sessions()) == 1)
-        assert not first.loop.alive and second.loop.alive
+        # the session leaves the table before its close() has stopped the loop
+        assert _until(lambda: not first.loop.alive) and second.loop.alive
     finally:
         for p in pages:
             p.close()
