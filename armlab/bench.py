@@ -268,7 +268,7 @@ def run_bench(args) -> int:
     from .cli import emit_json
 
     if getattr(args, "clients", None):  # the lab under load: N stand-in browser tabs
-        from .lab.load import format_load, run_load
+        from .harness.load import format_load, run_load
 
         result = run_load(args.mode, args.clients, args.seconds or 20.0)
         if args.json:
@@ -286,7 +286,7 @@ def run_bench(args) -> int:
         return 0
     result = measure(steps=args.steps, rounds=args.rounds)
     if getattr(args, "lab", False):
-        from .lab.bench import lab_bench
+        from .harness.lab_bench import lab_bench
 
         result["lab"] = lab_bench(seconds=args.seconds or 3.0)
     if args.json:
@@ -304,7 +304,7 @@ def run_bench(args) -> int:
         print(f"full loop, {name:<17} : {us:8.2f} us/step  {ms:7.2f} ms per simulated s"
               f"  ({us / result['native_us']:.2f}x native)")
     if "lab" in result:
-        from .lab.bench import format_lab_bench
+        from .harness.lab_bench import format_lab_bench
 
         print(format_lab_bench(result["lab"]))
     print(f"(median of {result['rounds']} interleaved blocks of {result['steps_per_block']} steps)")

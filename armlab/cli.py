@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--batch", type=_positive_int, nargs="*", metavar="N",
                        help="per-arm cost of the batch engine for these batch sizes (default: 1 16 256)")
     bench.add_argument("--clients", type=int, metavar="N",
-                       help="load the browser lab with N websocket tabs (see python -m armlab.lab.load)")
+                       help="load the browser lab with N websocket tabs (see python -m armlab.harness.load)")
     bench.add_argument("--mode", choices=("shared", "sandbox"), default="shared",
                        help="with --clients: one shared arm, or a session per tab")
     bench.add_argument("--seconds", type=float, default=None,

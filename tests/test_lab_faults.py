@@ -17,7 +17,7 @@ from armlab import params as P
 from armlab.controllers import CONTROLLERS
 from armlab.lab import exchange
 from armlab.lab.app import LabApp
-from armlab.lab.wsclient import TabPool
+from armlab.harness.wsclient import TabPool
 from waiting import until as _until
 
 TARGET = "Target angle (deg)"

@@ -1,4 +1,4 @@
-"""A one-minute soak of the sandbox lab (the ten-minute one is ``python -m armlab.lab.soak``).
+"""A one-minute soak of the sandbox lab (the ten-minute one is ``python -m armlab.harness.soak``).
 
 Four stand-in tabs join and leave every few seconds while one of them changes a control every
 second. Asserted: no traceback from the server, every session and loop freed once the tabs
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-from armlab.lab.soak import format_soak, run_soak
+from armlab.harness.soak import format_soak, run_soak
 
 SECONDS = float(os.environ.get("ARMLAB_SOAK_S", "60"))
 RUNAWAY_MB = 100.0

@@ -14,7 +14,6 @@ import argparse
 import sys
 import time
 
-import numpy as np
 
 from armlab import params as P
 from armlab.batch_control import run_batch

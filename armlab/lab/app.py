@@ -29,7 +29,7 @@ SCENE_HZ = 40.0  # aim above the 30 Hz promise: a busy machine delays some frame
 PLOT_EVERY = 3  # scene frames per plot update (13 Hz)
 TEXT_EVERY = 8  # scene frames per status/metrics text update (5 Hz)
 # Sandbox mode: one Python process draws every tab's page under the GIL, so each page is
-# redrawn less often and its plots carry fewer points (measured with armlab.lab.load).
+# redrawn less often and its plots carry fewer points (measured with armlab.harness.load).
 SANDBOX_SCENE_HZ = 20.0
 SANDBOX_PLOT_EVERY = 2  # 10 Hz
 SANDBOX_TEXT_EVERY = 4  # 5 Hz

@@ -621,7 +621,7 @@ DRAIN_BUDGET_S = 0.005  # a grouped loop's commands per turn: a slider storm sta
 class LoopGroup:
     """One thread stepping many loops in turn (sandbox mode: a session per browser tab).
 
-    Measured on 2 cores (python -m armlab.lab.load): 16 loops on threads of their own cost
+    Measured on 2 cores (python -m armlab.harness.load): 16 loops on threads of their own cost
     0.66–1.03 cores for the wake-ups and GIL hand-offs alone, the same 16 stepped by one thread
     0.26–0.38 cores — about what the physics itself needs. A trial in one session runs a chunk
     per turn, so the others keep real time meanwhile.

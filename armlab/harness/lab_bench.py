@@ -77,7 +77,7 @@ def lab_bench(seconds: float = 3.0, speeds: tuple[float, ...] = (1.0, 2.0, 5.0, 
               controller: str = "epc", use_browser: bool = True) -> dict:
     """Measure the lab with one client: real-time factor at ×1, highest speed that keeps pace,
     scene frames/s, plot updates/s, server CPU share, parameter-change latency."""
-    from .app import LabApp
+    from ..lab.app import LabApp
 
     app = LabApp(port=0, controller=controller).start()
     try:

@@ -1,9 +1,9 @@
 """Load test: N stand-in tabs on one lab server; what each session and each tab achieved.
 
-    python -m armlab.lab.load --mode sandbox --clients 16 --seconds 30
-    python -m armlab.lab.load --mode shared --clients 30 --seconds 30
+    python -m armlab.harness.load --mode sandbox --clients 16 --seconds 30
+    python -m armlab.harness.load --mode shared --clients 30 --seconds 30
 
-The server runs in this process; the tabs (:mod:`armlab.lab.wsclient`, viser's wire protocol
+The server runs in this process; the tabs (:mod:`armlab.harness.wsclient`, viser's wire protocol
 without rendering) run in a child process, so the CPU figures are the server's alone. Every
 session plays EPC on a step program (the arm keeps moving). Reported: per session the achieved
 real-time factor (simulated s per wall s, a backlog still to be simulated counted in); per tab
@@ -73,12 +73,12 @@ def paced_speed(s0, s1, wall: float) -> float:
 def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
              controller: str = "epc", max_sessions: int | None = None, engine: str = "group") -> dict:
     """Serve, connect ``clients`` tabs, play every session, measure ``seconds``; a report dict."""
-    from .app import LabApp
+    from ..lab.app import LabApp
 
     rss0 = rss_mb()
     app = LabApp(port=0, controller=controller, mode=mode, engine=engine,
                  max_sessions=max_sessions or max(clients, 1)).start()
-    child = subprocess.Popen([sys.executable, "-m", "armlab.lab.load", "--tabs-only", app.url, str(clients)],
+    child = subprocess.Popen([sys.executable, "-m", "armlab.harness.load", "--tabs-only", app.url, str(clients)],
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                              cwd=ROOT)
     try:
@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--tabs-only"]:
         return _tabs_main(argv[1], int(argv[2]))
-    ap = argparse.ArgumentParser(prog="python -m armlab.lab.load", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m armlab.harness.load", description=__doc__.split("\n")[0])
     ap.add_argument("--mode", choices=("shared", "sandbox"), default="sandbox")
     ap.add_argument("--clients", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=30.0)

@@ -1,10 +1,10 @@
 """Soak test: tabs joining and leaving, controls changing every second, for minutes.
 
-    python -m armlab.lab.soak --minutes 10 --clients 8            # sandbox mode (default)
-    python -m armlab.lab.soak --minutes 10 --clients 8 --mode shared
+    python -m armlab.harness.soak --minutes 10 --clients 8            # sandbox mode (default)
+    python -m armlab.harness.soak --minutes 10 --clients 8 --mode shared
 
 The server runs here; a child process keeps ``clients`` stand-in tabs open
-(:mod:`armlab.lab.wsclient`), and every second one tab moves a random slider to a random value
+(:mod:`armlab.harness.wsclient`), and every second one tab moves a random slider to a random value
 in its range (or plays, resets, runs a short trial, downloads the run), while every few seconds a
 tab closes and a new one opens. Reported: tracebacks printed by the server (callbacks, loops,
 redraws), resident memory after warm-up and at the end, and what is left once every tab has gone
@@ -108,7 +108,7 @@ def _lab_threads() -> list[str]:
 def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", seed: int = 1,
              warmup_s: float | None = None, sample_s: float = 5.0) -> dict:
     """Serve, churn ``clients`` tabs for ``seconds``; the report dict (see the module doc)."""
-    from .app import LabApp
+    from ..lab.app import LabApp
 
     warmup = warmup_s if warmup_s is not None else min(120.0, 0.25 * seconds)
     threads_before = _lab_threads()
@@ -118,7 +118,7 @@ def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", se
     try:
         app = LabApp(port=0, controller="epc", mode=mode, max_sessions=max(40, 2 * clients)).start()
         t0 = time.monotonic()
-        child = subprocess.Popen([sys.executable, "-m", "armlab.lab.soak", "--tabs-only", app.url, str(clients),
+        child = subprocess.Popen([sys.executable, "-m", "armlab.harness.soak", "--tabs-only", app.url, str(clients),
                                   str(seconds), str(seed)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
         peak_sessions = 0
         while child.poll() is None:
@@ -130,7 +130,7 @@ def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", se
         left = {"sessions": len(app.sessions()) - (1 if mode == "shared" else 0),
                 "group_loops": len(app.group) if app.group is not None else 0}
         rss_end_connected = rss[-1][1] if rss else rss_mb()
-        from .app import release_freed_memory
+        from ..lab.app import release_freed_memory
         release_freed_memory()
         rss_idle = rss_mb()  # every tab gone: what the churn left in the process
         app.stop()
@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--tabs-only"]:
         return _tabs_main(argv[1], int(argv[2]), float(argv[3]), int(argv[4]))
-    ap = argparse.ArgumentParser(prog="python -m armlab.lab.soak", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m armlab.harness.soak", description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--mode", choices=("shared", "sandbox"), default="sandbox")
