@@ -26,6 +26,8 @@ KEYS = (
     "oscillations",
     "steady_state_error_deg",
     "final_angle_deg",
+    "iae_deg_s",
+    "itae_deg_s2",
 )
 
 
@@ -38,6 +40,15 @@ def settling_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
     if last == len(t) - 1:
         return None
     return round(float(t[last + 1] - t[0]), TIME_DIGITS)
+
+
+def integrated_errors(t: np.ndarray, err_deg: np.ndarray) -> tuple[float, float]:
+    """(IAE = ∫|e| dt in deg·s, ITAE = ∫(t − t[0])·|e| dt in deg·s²) over the whole record,
+    by the trapezoidal rule on the samples; t (n,) s, err_deg (n,) deg."""
+    if t.size < 2:
+        return 0.0, 0.0
+    a = np.abs(err_deg)
+    return float(np.trapezoid(a, t)), float(np.trapezoid((t - t[0]) * a, t))
 
 
 def _first_reach(progress: np.ndarray, level: float) -> int | None:
@@ -58,7 +69,8 @@ def step_info(time_s, angle_deg, target_deg: float, initial_deg: float) -> dict:
     e = target − angle. Returns the :data:`KEYS`: rise time 10–90% of the step (s), settling
     time into 2% of the step and into 0.5° (s), overshoot past the target in % of the step,
     oscillations (sign changes of e outside ±0.05°), steady-state error (mean e over the last
-    1 s, deg) and the final angle (deg).
+    1 s, deg), the final angle (deg), and the integrated absolute error IAE = ∫|e| dt (deg·s)
+    and time-weighted ITAE = ∫t·|e| dt (deg·s², t from the first sample), both over the record.
     """
     t = np.asarray(time_s, dtype=float)
     y = np.asarray(angle_deg, dtype=float)
@@ -73,6 +85,7 @@ def step_info(time_s, angle_deg, target_deg: float, initial_deg: float) -> dict:
     out["oscillations"] = count_oscillations(err)
     out["steady_state_error_deg"] = float(np.mean(err[t >= t[-1] - STEADY_WINDOW_S]))
     out["settling_time_abs_s"] = settling_time(t, err, SETTLING_ABS_DEG)
+    out["iae_deg_s"], out["itae_deg_s2"] = integrated_errors(t, err)
     if step == 0.0:
         return out  # no step: rise, 2% band and overshoot are undefined
     out["settling_time_s"] = settling_time(t, err, SETTLING_FRACTION * abs(step))
@@ -94,8 +107,10 @@ def response_metrics(time_s, angle_deg, target_deg: float, initial_deg: float, d
     """:func:`step_info` of a trial's response up to its last good step, plus ``diverged``;
     non-finite values become None. One definition for single and batched trials."""
     out = step_info(time_s, angle_deg, target_deg, initial_deg)
-    if diverged:  # a run that failed has not settled, whatever its last samples say
-        out["settling_time_s"] = out["settling_time_abs_s"] = None
+    if diverged:  # a run that failed has not settled, whatever its last samples say, and
+        # its error integrals would cover only the part before it failed
+        for k in ("settling_time_s", "settling_time_abs_s", "iae_deg_s", "itae_deg_s2"):
+            out[k] = None
     out["diverged"] = bool(diverged)
     return {k: _finite_or_none(x) for k, x in out.items()}
 

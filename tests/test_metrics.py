@@ -58,6 +58,18 @@ def test_underdamped_second_order_overshoot_and_sign_changes():
     assert info["rise_time_s"] < math.pi / wd  # 90% is reached before the first peak
 
 
+def test_error_integrals_of_a_first_order_step_are_textbook():
+    """e = A·exp(−t/τ): IAE = Aτ(1 − exp(−T/τ)), ITAE = Aτ²(1 − (1 + T/τ)·exp(−T/τ))."""
+    tau, step, end = 0.3, 60.0, T[-1]
+    info = step_info(T, first_order(10.0, 70.0, tau), 70.0, 10.0)
+    decay = math.exp(-end / tau)
+    assert info["iae_deg_s"] == pytest.approx(step * tau * (1 - decay), rel=1e-4)
+    assert info["itae_deg_s2"] == pytest.approx(step * tau**2 * (1 - (1 + end / tau) * decay), rel=1e-4)
+    # a constant error of 2 deg for 6 s: IAE = 12 deg·s, ITAE = 2·6²/2 = 36 deg·s²
+    flat = step_info(T, np.full_like(T, 73.0), 75.0, 0.0)
+    assert flat["iae_deg_s"] == pytest.approx(12.0) and flat["itae_deg_s2"] == pytest.approx(36.0)
+
+
 def test_curve_that_never_settles_gives_none():
     y = 75.0 + 3.0 * np.cos(2 * math.pi * T)  # ends on a peak, outside every band
     info = step_info(T, y, 75.0, 0.0)
@@ -109,6 +121,7 @@ def test_diverged_trial_has_no_settling_time():
     out = trial_metrics(tr)
     assert out["diverged"] is True
     assert out["settling_time_s"] is None and out["settling_time_abs_s"] is None
+    assert out["iae_deg_s"] is None and out["itae_deg_s2"] is None  # the trial did not finish
     assert "feedforward" not in out  # no EPC signals recorded
 
 
