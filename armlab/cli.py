@@ -151,10 +151,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _extensions():
     """Subcommands defined beside their feature; an import error here is a bug, not optional."""
-    from . import presets, reproduce, sweep
+    from . import presets, reproduce, sweep, tune_cli
     from .lab import cli as lab_cli
 
-    return [presets.register_cli, reproduce.register_cli, lab_cli.register_cli, sweep.register_cli]
+    return [presets.register_cli, reproduce.register_cli, lab_cli.register_cli, sweep.register_cli,
+            tune_cli.register_cli]
 
 
 def main(argv: list[str] | None = None) -> int:

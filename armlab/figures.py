@@ -109,4 +109,27 @@ def plot_solution_space(path: Path, title: str, sheets: dict) -> Path:
     return _save(plt, fig, path)
 
 
-
+def plot_tune(path: Path, before, after, title: str) -> Path:
+    """``armlab tune --out``: the angle on every scenario before (dashed) and after tuning;
+    ``before``, ``after`` are matching lists of ``armlab.tune.ScenarioRun``."""
+    plt = _pyplot()
+    n = len(after)
+    cols = min(3, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False, sharex=True)
+    for ax, b, a in zip(axes.ravel(), before, after):
+        for run, label, style in ((b, "before", dict(color="0.55", ls="--")), (a, "after", dict(color="C0"))):
+            tr = run.trial
+            ax.plot(tr.time, tr.angle_deg, lw=1.3, label=label + (" (diverged)" if tr.diverged else ""), **style)
+        ax.axhline(a.values["target_deg"], color="0.3", lw=0.8, ls=":", label="target")
+        ax.set_title(" ".join(f"{k}={v:g}" for k, v in a.scenario.items()) or "base", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("elbow angle (deg)")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle(title, fontsize=11)
+    return _save(plt, fig, path)

@@ -1,0 +1,258 @@
+"""``armlab tune``: the command line around :func:`armlab.tune.optimise` — arguments, the
+progress bar, the before/after table, ``--json`` and the files of ``--out``."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shlex
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
+from . import params as P
+from .tune import (OBJECTIVES, TuneProblem, TuneResult, open_executor, optimise, parse_constraint,
+                   parse_objective, parse_scenario, parse_tune, run_scenarios)
+
+DEFAULT_OBJECTIVE = "worst-itae"
+TABLE_METRICS = ("iae_deg_s", "itae_deg_s2", "settling_time_s", "overshoot_pct", "oscillations",
+                 "steady_state_error_deg", "diverged")
+
+
+@contextmanager
+def progress_bar(enabled: bool):
+    """A callback for ``optimise(progress=)`` drawing trials done and time left on stderr, or
+    None. Local adapter: the lead points it at armlab/progress.py when both are merged."""
+    if not enabled:
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
+
+    columns = (TextColumn("tune"), BarColumn(), MofNCompleteColumn(), TextColumn("trials"),
+               TimeElapsedColumn(), TextColumn("elapsed,"), TimeRemainingColumn(), TextColumn("left"),
+               TextColumn("{task.fields[best]}"))
+    with Progress(*columns, console=Console(stderr=True)) as bar:
+        task = bar.add_task("tune", total=None, best="")
+
+        def update(done: int, planned: int, best) -> None:
+            bar.update(task, total=planned, completed=done,
+                       best=f"best score {best.score.score:.5g}" if best is not None else "")
+
+        yield update
+
+
+def problem_from_args(args) -> TuneProblem:
+    from .cli import preset_controller, resolve_values
+
+    controller = args.controller or preset_controller(args.preset)
+    if controller is None:
+        raise P.ParamError("give --controller NAME (or a --preset that shows one)")
+    return TuneProblem(
+        controller=controller,
+        bounds=tuple(parse_tune(t) for t in args.tune),
+        base=resolve_values(args),
+        scenarios=tuple(parse_scenario(s) for s in args.scenario),
+        duration_s=args.duration,
+        objective=parse_objective(args.objective),
+        constraints=tuple(parse_constraint(c) for c in args.constraint),
+        model_path=args.model,
+    )
+
+
+def reproduce_commands(args, problem: TuneProblem, best: dict[str, float]) -> list[str]:
+    """One ``armlab run`` per scenario that reruns the tuned setting; values in full precision."""
+    sets = dict(P.parse_assignment(s) for s in args.sets)
+    head = ["armlab", "run", "--controller", problem.controller, "--duration", repr(problem.duration_s)]
+    head += ["--preset", args.preset] if args.preset else []
+    head += ["--model", args.model] if args.model else []
+    out = []
+    for scenario in problem.scenario_dicts():
+        values = {**sets, **best, **scenario}
+        out.append(shlex.join(head + [a for k, v in values.items() for a in ("--set", f"{k}={v!r}")] + ["--json"]))
+    return out
+
+
+def _label(scenario: dict[str, float]) -> str:
+    return " ".join(f"{k}={v:g}" for k, v in scenario.items()) or "(base)"
+
+
+def _cell(v) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return str(v)
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _table(rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
+
+
+def _side(problem: TuneProblem, runs) -> dict:
+    s = problem.score([r.metrics for r in runs])
+    return {"objective": s.objective, "penalty": s.penalty, "score": s.score, "diverged": s.diverged,
+            "scenarios": [{"scenario": r.scenario, "metrics": r.metrics} for r in runs]}
+
+
+def document(args, result: TuneResult, before, after) -> dict:
+    """What ``--json`` prints and ``--out`` keeps as tune.json."""
+    problem = result.problem
+    b, a = _side(problem, before), _side(problem, after)
+    gain = 100.0 * (b["objective"] - a["objective"]) / b["objective"] if b["objective"] else None
+    return {
+        "controller": problem.controller,
+        "objective": problem.objective.name,
+        "metric": problem.objective.metric,
+        "constraints": [str(c) for c in problem.constraints],
+        "tune": {x.name: [x.lo, x.hi] for x in problem.bounds},
+        "scenarios": problem.scenario_dicts(),
+        "duration_s": problem.duration_s,
+        "start": problem.start,
+        "start_in_bounds": result.start is not None,
+        "best": result.best.values,
+        "before": b,
+        "after": a,
+        "improvement_pct": gain,
+        "trials": len(result.history),
+        "budget": result.budget,
+        "population": result.population,
+        "generations": result.generations,
+        "stopped": result.stopped,
+        "seed": result.seed,
+        "wall_s": round(result.wall_s, 3),
+        "reproduce": reproduce_commands(args, problem, result.best.values),
+    }
+
+
+def report_text(doc: dict) -> str:
+    lines = [f"tuned {doc['controller']} over {len(doc['scenarios'])} scenario(s) of {doc['duration_s']:g} s, "
+             f"objective {doc['objective']} ({doc['metric']})"
+             + (f", constraints {', '.join(doc['constraints'])}" if doc["constraints"] else "")]
+    rows = [["parameter", "before", "best", "range"]]
+    rows += [[n, repr(doc["start"][n]), repr(v), f"[{doc['tune'][n][0]:g}, {doc['tune'][n][1]:g}]"]
+             for n, v in doc["best"].items()]
+    lines += [_table(rows), ""]
+    b, a = doc["before"], doc["after"]
+    change = f" ({-doc['improvement_pct']:+.1f} %)" if doc["improvement_pct"] is not None else ""
+    lines.append(f"objective {doc['objective']}: before {b['objective']:.6g}, after {a['objective']:.6g}{change}"
+                 + (f"; penalty before {b['penalty']:.4g}, after {a['penalty']:.4g}" if doc["constraints"] else ""))
+    lines.append(f"{doc['trials']} trials of a budget of {doc['budget']} (population {doc['population']}, "
+                 f"{doc['generations']} generations, stopped: {doc['stopped']}), {doc['wall_s']:.1f} s")
+    if not doc["start_in_bounds"]:
+        lines.append("note: the before values lie outside the --tune ranges, so the search did not start from them")
+    extra = [c.split("<=")[0] for c in doc["constraints"]]
+    metrics = [m for m in TABLE_METRICS if m != doc["metric"]] + [m for m in extra if m not in TABLE_METRICS]
+    metrics = [doc["metric"]] + list(dict.fromkeys(metrics))
+    rows = [["scenario", "run", *metrics]]
+    for sb, sa in zip(b["scenarios"], a["scenarios"]):
+        for name, side in (("before", sb), ("after", sa)):
+            rows.append([_label(side["scenario"]) if name == "before" else "", name,
+                         *(_cell(side["metrics"].get(m)) for m in metrics)])
+    lines += ["", _table(rows), "", "reproduce a scenario with:", doc["reproduce"][0]]
+    return "\n".join(lines)
+
+
+def write_history(path: Path, result: TuneResult) -> None:
+    """One row per trial: its values (full precision), score parts, and its objective metric
+    per scenario."""
+    problem = result.problem
+    labels = [_label(s) for s in problem.scenario_dicts()]
+    metric = problem.objective.metric
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["trial", "generation", *problem.names, "score", "objective", "penalty",
+                    "diverged_scenarios", *(f"{metric}@{lab}" for lab in labels)])
+        for r in result.history:
+            w.writerow([r.index, r.generation, *r.values.values(), r.score.score, r.score.objective,
+                        r.score.penalty, r.score.diverged, *(m.get(metric) for m in r.metrics)])
+
+
+def write_outputs(out: Path, doc: dict, result: TuneResult, before, after) -> dict[str, str]:
+    from .lab.exchange import params_json
+
+    files = {"history": out / "history.csv", "params": out / "params.json", "report": out / "tune.json"}
+    write_history(files["history"], result)
+    after_values = P.resolve(result.problem.base, result.best.values)
+    files["params"].write_text(params_json(after_values, result.problem.controller))
+    try:
+        from .figures import plot_tune
+    except ImportError:  # matplotlib is the [report] extra
+        plot_tune = None
+    if plot_tune is not None:
+        try:
+            files["figure"] = plot_tune(out / "before_after.png", before, after,
+                                        f"{doc['controller']}: {doc['objective']} {doc['before']['objective']:.4g}"
+                                        f" → {doc['after']['objective']:.4g}")
+        except ImportError:
+            print("armlab: before/after figure skipped: pip install 'armlab[report]' for matplotlib",
+                  file=sys.stderr)
+    paths = {k: str(v) for k, v in files.items()}
+    files["report"].write_text(json.dumps({**doc, "files": paths}, indent=1))
+    return paths
+
+
+def cmd_tune(args) -> int:
+    problem = problem_from_args(args)
+    if args.workers < 0:
+        raise P.ParamError(f"--workers must be 0 (the core count) or more, got {args.workers}")
+    if args.workers and args.dask:
+        raise P.ParamError("give --workers or --dask, not both")
+    if args.seed < 0:
+        raise P.ParamError(f"--seed must be 0 or more, got {args.seed}")
+    from .tune import plan
+
+    plan(args.budget, len(problem.bounds))  # a budget too small fails before anything runs
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        if not out.parent.is_dir():
+            raise P.ParamError(f"--out {out}: folder {out.parent} does not exist")
+        out.mkdir(exist_ok=True)
+    workers = args.workers or os.cpu_count() or 1
+    show = args.progress or sys.stderr.isatty()
+    try:
+        with open_executor(workers, args.dask) as (executor, chunks), progress_bar(show) as bar:
+            result = optimise(problem, args.budget, args.seed, executor, chunks, progress=bar)
+    except KeyboardInterrupt:
+        print("\ninterrupted: nothing tuned", file=sys.stderr)
+        return 130
+    before = run_scenarios(problem, problem.start)
+    after = run_scenarios(problem, result.best.values)
+    doc = document(args, result, before, after)
+    if out is not None:
+        doc["files"] = write_outputs(out, doc, result, before, after)
+    if args.json:
+        print(json.dumps(doc, allow_nan=False))
+    else:
+        print(report_text(doc))
+        for name, path in doc.get("files", {}).items():
+            print(f"{name}: {path}")
+    return 0
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("tune", help="tune parameters for a step-response objective over scenarios")
+    p.add_argument("--controller", help="controller to tune (default: the preset's)")
+    p.add_argument("--tune", action="append", default=[], metavar="NAME=LO:HI",
+                   help="a parameter to tune and its range (repeatable)")
+    p.add_argument("--scenario", action="append", default=[], metavar="NAME=V1,V2,...",
+                   help="values a parameter takes across scenarios; lists combine as a product (repeatable)")
+    p.add_argument("--duration", type=float, default=10.0, help="simulated seconds per scenario (default 10)")
+    p.add_argument("--objective", default=DEFAULT_OBJECTIVE,
+                   help=f"one of: {', '.join(OBJECTIVES)} (default {DEFAULT_OBJECTIVE})")
+    p.add_argument("--constraint", action="append", default=[], metavar="METRIC<=X",
+                   help="a limit on a metric in every scenario, by penalty (repeatable)")
+    p.add_argument("--budget", type=int, default=300, help="most trials (candidate × all scenarios) to run")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the optimiser (default 0)")
+    p.add_argument("--workers", type=int, default=0, help="local processes (default: core count)")
+    p.add_argument("--dask", metavar="ADDRESS", help="run the trials on this Dask scheduler instead")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.add_argument("--out", metavar="DIR", help="write history.csv, params.json, tune.json, before_after.png")
+    p.add_argument("--progress", action="store_true", help="draw the progress bar even when stderr is not a terminal")
+    p.add_argument("--preset")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE")
+    p.add_argument("--model")
+    p.set_defaults(func=cmd_tune)
