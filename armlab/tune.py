@@ -15,9 +15,11 @@ Score of a trial, lower is better:
               own unit (%, deg, sign changes, s); a steady-state error counts by its magnitude, a
               time that does not exist (never settled) as the duration; diverged scenarios
               already score 2 × bound and add no penalty.
-  score     = objective + penalty.
+  score     = objective + penalty (+ 1e-6 × the mean over scenarios, for ``worst-``).
 A constraint violated by one unit costs as much as the worst possible run: a static penalty
-that leaves the optimiser a slope back to the feasible set.
+that leaves the optimiser a slope back to the feasible set. The small mean term breaks the ties
+of a worst-case objective: wherever the worst scenario does not change (a gate that never opens
+for it), candidates are still told apart by how the other scenarios do.
 
 :func:`optimise` is pure (no printing): a progress callback and a cancel flag let the CLI and a
 lab tab drive it the same way. :func:`run_scenarios` reruns a setting as single trials, the
@@ -45,6 +47,7 @@ ERROR_SPAN_DEG = P.BY_NAME["target_deg"].hi - P.BY_NAME["target_deg"].lo  # larg
 OBJECTIVE_METRICS = {"iae": "iae_deg_s", "itae": "itae_deg_s2", "settling": "settling_time_s"}
 TIME_METRICS = ("rise_time_s", "settling_time_s", "settling_time_abs_s")  # None: not within the trial
 SIGNED_METRICS = ("steady_state_error_deg",)  # constrained by magnitude
+WORST_TIE_BREAK = 1e-6  # weight of the mean in a worst- objective's score
 MIN_POPULATION = 5  # scipy's smallest population
 POPULATION_PER_PARAM = 15  # scipy's default popsize
 MIN_GENERATIONS = 10  # a small budget shrinks the population before the generations
@@ -220,9 +223,11 @@ class TuneProblem:
     def score(self, per_scenario: list[Mapping]) -> Score:
         """The trial's :class:`Score` from its metrics, one dict per scenario point."""
         values = [self.scenario_value(m) for m in per_scenario]
-        objective = max(values) if self.objective.worst else float(np.mean(values))
+        mean = float(np.mean(values))
+        objective = max(values) if self.objective.worst else mean
         penalty = self.bound * sum(self.violation(m) for m in per_scenario)
-        return Score(objective + penalty, objective, penalty, sum(bool(m["diverged"]) for m in per_scenario))
+        tie = WORST_TIE_BREAK * mean if self.objective.worst else 0.0
+        return Score(objective + penalty + tie, objective, penalty, sum(bool(m["diverged"]) for m in per_scenario))
 
 
 @dataclass(frozen=True)

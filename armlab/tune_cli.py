@@ -114,6 +114,7 @@ def document(args, result: TuneResult, before, after) -> dict:
         "start": problem.start,
         "start_in_bounds": result.start is not None,
         "best": result.best.values,
+        "search_score": result.best.score.score,  # the batch engine's, equal to rounding
         "before": b,
         "after": a,
         "improvement_pct": gain,
@@ -252,7 +253,7 @@ def register_cli(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.add_argument("--out", metavar="DIR", help="write history.csv, params.json, tune.json, before_after.png")
     p.add_argument("--progress", action="store_true", help="draw the progress bar even when stderr is not a terminal")
-    p.add_argument("--preset")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE")
-    p.add_argument("--model")
+    from .cli import _add_values_args
+
+    _add_values_args(p)  # the setting every trial starts from: its tuned values are "before"
     p.set_defaults(func=cmd_tune)

@@ -74,13 +74,17 @@ def test_score_aggregates_penalises_and_bounds_as_documented():
     ok = _metrics(itae_deg_s2=2.0, overshoot_pct=1.0, steady_state_error_deg=-0.2, settling_time_s=0.5)
     worse = _metrics(itae_deg_s2=6.0, overshoot_pct=1.0, steady_state_error_deg=0.1, settling_time_s=0.9)
     s = p.score([ok, worse])
-    assert (s.score, s.objective, s.penalty, s.diverged) == (6.0, 6.0, 0.0, 0)
+    assert (s.objective, s.penalty, s.diverged) == (6.0, 0.0, 0)
+    assert s.score == 6.0 + 1e-6 * 4.0  # the worst, ties broken by the mean
     assert _problem(objective=OBJECTIVES["itae"]).score([ok, worse]).objective == 4.0  # the mean
     # 2 % overshoot too much, an error of −0.5 deg (0.2 too much by magnitude), never settled
     # (counts as the duration, 0.5 s too late): penalty = bound × (2 + 0.2 + 0.5)
     bad = _metrics(itae_deg_s2=1.0, overshoot_pct=7.0, steady_state_error_deg=-0.5, settling_time_s=None)
     s = p.score([ok, bad])
     assert s.objective == 2.0 and s.penalty == pytest.approx(bound * 2.7)
+    assert s.score == pytest.approx(s.objective + s.penalty, rel=1e-6)
+    # equal worst scenarios: the better mean scores lower
+    assert p.score([ok, worse]).score < p.score([worse, worse]).score
     # a diverged scenario: twice the bound, whatever its truncated metrics say
     s = p.score([ok, _metrics(itae_deg_s2=0.1, diverged=True)])
     assert s.objective == 2 * bound and s.diverged == 1 and s.penalty == 0.0
