@@ -270,6 +270,16 @@ def plan(budget: int, n_params: int) -> tuple[int, int]:
     return population, budget // population - 1
 
 
+def _metrics(cells: list) -> dict:
+    """A sweep row's metric cells as a dict; a trial that could not run (no metrics, its error
+    in a last cell) counts as diverged."""
+    m = dict(zip(METRIC_COLUMNS, cells))
+    if m.get("diverged") is None:
+        m["diverged"] = True
+        m["error"] = str(cells[-1]) if len(cells) > len(METRIC_COLUMNS) else "no metrics"
+    return m
+
+
 def evaluate(problem: TuneProblem, candidates: list[tuple[float, ...]], executor: Executor | None = None,
              chunks: int = 1, cancel: Callable[[], bool] | None = None,
              on_done: Callable[[int], None] | None = None) -> list[list[dict]]:
@@ -289,7 +299,7 @@ def evaluate(problem: TuneProblem, candidates: list[tuple[float, ...]], executor
     results: list[list | None] = [None] * len(groups)
 
     def take(i: int, rows: list[list]) -> None:
-        results[i] = [dict(zip(METRIC_COLUMNS, r[len(names):])) for r in rows]
+        results[i] = [_metrics(r[len(names):]) for r in rows]
         if on_done:
             on_done(len(groups[i]))
 

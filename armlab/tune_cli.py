@@ -13,7 +13,7 @@ from pathlib import Path
 
 from . import params as P
 from .tune import (OBJECTIVES, TuneProblem, TuneResult, open_executor, optimise, parse_constraint,
-                   parse_objective, parse_scenario, parse_tune, run_scenarios)
+                   parse_objective, parse_scenario, parse_tune, plan, run_scenarios)
 
 DEFAULT_OBJECTIVE = "worst-itae"
 TABLE_METRICS = ("iae_deg_s", "itae_deg_s2", "settling_time_s", "overshoot_pct", "oscillations",
@@ -21,27 +21,24 @@ TABLE_METRICS = ("iae_deg_s", "itae_deg_s2", "settling_time_s", "overshoot_pct",
 
 
 @contextmanager
-def progress_bar(enabled: bool):
-    """A callback for ``optimise(progress=)`` drawing trials done and time left on stderr, or
-    None. Local adapter: the lead points it at armlab/progress.py when both are merged."""
+def progress_bar(total: int, label: str, enabled: bool | None = None):
+    """Yields ``advance(n=1)`` drawing done/total and time left on stderr; ``enabled=None``
+    draws only on a terminal. Local adapter with armlab/progress.py's signature: the lead
+    points the import there when both are merged."""
+    if enabled is None:
+        enabled = sys.stderr.isatty()
     if not enabled:
-        yield None
+        yield lambda n=1: None
         return
     from rich.console import Console
     from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
                                TimeRemainingColumn)
 
-    columns = (TextColumn("tune"), BarColumn(), MofNCompleteColumn(), TextColumn("trials"),
-               TimeElapsedColumn(), TextColumn("elapsed,"), TimeRemainingColumn(), TextColumn("left"),
-               TextColumn("{task.fields[best]}"))
+    columns = (TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("trials"),
+               TimeElapsedColumn(), TextColumn("elapsed,"), TimeRemainingColumn(), TextColumn("left"))
     with Progress(*columns, console=Console(stderr=True)) as bar:
-        task = bar.add_task("tune", total=None, best="")
-
-        def update(done: int, planned: int, best) -> None:
-            bar.update(task, total=planned, completed=done,
-                       best=f"best score {best.score.score:.5g}" if best is not None else "")
-
-        yield update
+        task = bar.add_task(label, total=total)
+        yield lambda n=1: bar.advance(task, n)
 
 
 def problem_from_args(args) -> TuneProblem:
@@ -204,19 +201,23 @@ def cmd_tune(args) -> int:
         raise P.ParamError("give --workers or --dask, not both")
     if args.seed < 0:
         raise P.ParamError(f"--seed must be 0 or more, got {args.seed}")
-    from .tune import plan
-
-    plan(args.budget, len(problem.bounds))  # a budget too small fails before anything runs
+    population, generations = plan(args.budget, len(problem.bounds))  # a bad budget fails here
     out = Path(args.out) if args.out else None
     if out is not None:
         if not out.parent.is_dir():
             raise P.ParamError(f"--out {out}: folder {out.parent} does not exist")
         out.mkdir(exist_ok=True)
     workers = args.workers or os.cpu_count() or 1
-    show = args.progress or sys.stderr.isatty()
+    seen = [0]  # trials the bar has been told of
+
+    def progress(done: int, planned: int, best) -> None:
+        advance(done - seen[0])
+        seen[0] = done
+
     try:
-        with open_executor(workers, args.dask) as (executor, chunks), progress_bar(show) as bar:
-            result = optimise(problem, args.budget, args.seed, executor, chunks, progress=bar)
+        with open_executor(workers, args.dask) as (executor, chunks), \
+                progress_bar(population * (generations + 1), "tune", args.progress) as advance:
+            result = optimise(problem, args.budget, args.seed, executor, chunks, progress=progress)
     except KeyboardInterrupt:
         print("\ninterrupted: nothing tuned", file=sys.stderr)
         return 130
@@ -252,7 +253,8 @@ def register_cli(sub) -> None:
     p.add_argument("--dask", metavar="ADDRESS", help="run the trials on this Dask scheduler instead")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.add_argument("--out", metavar="DIR", help="write history.csv, params.json, tune.json, before_after.png")
-    p.add_argument("--progress", action="store_true", help="draw the progress bar even when stderr is not a terminal")
+    p.add_argument("--progress", action="store_true", default=None,
+                   help="draw the progress bar even when stderr is not a terminal")
     from .cli import _add_values_args
 
     _add_values_args(p)  # the setting every trial starts from: its tuned values are "before"

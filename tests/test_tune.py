@@ -200,3 +200,24 @@ def test_a_dask_cluster_scores_as_this_process_does():
             assert chunks == 2  # one chunk per worker of the cluster
             there = optimise(problem, 10, seed=2, executor=executor, chunks=chunks)
     assert [r.score for r in here.history] == [r.score for r in there.history]
+
+
+def test_a_trial_that_could_not_run_scores_as_diverged():
+    from armlab.tune import _metrics
+
+    cells = [None] * (len(KEYS) + 1) + ["RuntimeError: boom"]  # a sweep row with its error cell
+    m = _metrics(cells)
+    assert m["diverged"] is True and m["error"] == "RuntimeError: boom"
+    assert _problem().score([m, m]).objective == 2 * _problem().bound
+
+
+def test_progress_goes_to_stderr_only_when_asked(capsys):
+    argv = ["tune", "--controller", "fepc", "--tune", "fepc.k_l=0:2", "--duration", "0.3",
+            "--budget", "10", "--workers", "1", "--json"]
+    assert main(argv) == 0
+    quiet = capsys.readouterr()
+    assert quiet.err == "" and json.loads(quiet.out)["trials"] == 10  # not a terminal: no bar
+    assert main(argv + ["--progress"]) == 0
+    drawn = capsys.readouterr()
+    assert "10/10" in drawn.err and "trials" in drawn.err
+    assert json.loads(drawn.out)["trials"] == 10  # stdout still holds one JSON document
