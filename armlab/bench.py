@@ -6,7 +6,6 @@ hits both alike; the figure is the median over blocks of microseconds per simula
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import statistics
@@ -17,7 +16,7 @@ import mujoco
 from . import params as P
 from .controllers import CONTROLLERS, make_controller
 from .plant import default_model_path
-from .sim import ArmSim
+from .sim import CONTROL_PERIOD_S, ArmSim
 
 HOLD_DEG = 75.0  # pose both arms hold while timed: away from the joint limits
 
@@ -113,10 +112,17 @@ def measure(steps: int = 20000, rounds: int = 7, controllers: bool = True) -> di
     if sim.diverged:  # a stopped arm steps in no time: its figure would be meaningless
         raise RuntimeError(f"bench: the timed arm diverged ({sim.message})")
     out = {k: statistics.median(v) for k, v in samples.items()}
+    # one armlab step is one 1 ms control period (sim.substeps physics steps); the native
+    # model steps at its 1 ms timestep: per step and per simulated second are the same ratio
+    per_s = 1.0 / (CONTROL_PERIOD_S * 1e3)  # µs per step → ms per simulated second
     result = {
         "native_us": round(out["native_us"], 3),
         "armlab_us": round(out["armlab_us"], 3),
         "ratio": round(out["armlab_us"] / out["native_us"], 3),
+        "native_ms_per_sim_s": round(out["native_us"] * per_s, 3),
+        "armlab_ms_per_sim_s": round(out["armlab_us"] * per_s, 3),
+        "physics_dt_ms": sim.physics_dt * 1e3,
+        "substeps": sim.substeps,
         "steps_per_block": steps,
         "rounds": rounds,
     }
@@ -127,6 +133,7 @@ def measure(steps: int = 20000, rounds: int = 7, controllers: bool = True) -> di
         result["heaviest_controller"] = heaviest
         result["heaviest_loop_us"] = loop[heaviest]
         result["heaviest_ratio"] = round(loop[heaviest] / out["native_us"], 3)
+        result["loop_ms_per_sim_s"] = {k: round(v * per_s, 3) for k, v in loop.items()}
     return result
 
 
@@ -258,30 +265,44 @@ def format_batch(result: dict) -> str:
 
 
 def run_bench(args) -> int:
+    from .cli import emit_json
+
     if getattr(args, "clients", None):  # the lab under load: N stand-in browser tabs
         from .lab.load import format_load, run_load
 
-        result = run_load(args.mode, args.clients, args.seconds)
-        print(json.dumps(result) if args.json else format_load(result))
+        result = run_load(args.mode, args.clients, args.seconds or 20.0)
+        if args.json:
+            emit_json(args, result)
+        else:
+            print(format_load(result))
         return 0
     if getattr(args, "batch", None) is not None:
         # a batch block holds 5x --steps arm-steps: 100 000 by default, ~390 steps of 256 arms
         result = measure_batch(args.batch or [1, 16, 256], arm_steps=5 * args.steps, rounds=args.rounds)
-        print(json.dumps(result) if args.json else format_batch(result))
+        if args.json:
+            emit_json(args, result)
+        else:
+            print(format_batch(result))
         return 0
     result = measure(steps=args.steps, rounds=args.rounds)
     if getattr(args, "lab", False):
         from .lab.bench import lab_bench
 
-        result["lab"] = lab_bench()
+        result["lab"] = lab_bench(seconds=args.seconds or 3.0)
     if args.json:
-        print(json.dumps(result))
+        emit_json(args, result)
         return 0
-    print(f"native MuJoCo <muscle> step : {result['native_us']:8.2f} us/step")
-    print(f"armlab step (2 Thelen + mj) : {result['armlab_us']:8.2f} us/step")
+    print(f"per 1 ms step and per simulated second; armlab: {result['substeps']} physics step(s) of "
+          f"{result['physics_dt_ms']:g} ms per 1 ms control period, native: its 1 ms timestep")
+    print(f"native MuJoCo <muscle> step : {result['native_us']:8.2f} us/step  "
+          f"{result['native_ms_per_sim_s']:7.2f} ms per simulated s")
+    print(f"armlab step (2 Thelen + mj) : {result['armlab_us']:8.2f} us/step  "
+          f"{result['armlab_ms_per_sim_s']:7.2f} ms per simulated s")
     print(f"ratio armlab/native         : {result['ratio']:8.2f}  (target <= 3)")
     for name, us in result.get("loop_us", {}).items():
-        print(f"full loop, {name:<17} : {us:8.2f} us/step  ({us / result['native_us']:.2f}x native)")
+        ms = result["loop_ms_per_sim_s"][name]
+        print(f"full loop, {name:<17} : {us:8.2f} us/step  {ms:7.2f} ms per simulated s"
+              f"  ({us / result['native_us']:.2f}x native)")
     if "lab" in result:
         from .lab.bench import format_lab_bench
 

@@ -418,29 +418,26 @@ def run_scenarios(problem: TuneProblem, tuned: Mapping[str, float]) -> list[Scen
 
 @contextmanager
 def open_executor(workers: int = 1, dask_address: str | None = None) -> Iterator[tuple[Executor | None, int]]:
-    """(executor, chunks per generation): a Dask cluster, ``workers`` local processes, or none
-    (in this process) for one worker."""
+    """(executor, chunks per generation): a Dask cluster (a chunk per worker thread),
+    ``workers`` local processes, or none (in this process) for one worker."""
     if dask_address:
+        from .cluster import ClusterWatch, connect
+
+        client = connect(dask_address)  # ParamError in one line, within the connect timeout
         try:
-            from distributed import Client  # optional extra: armlab[cluster]
-        except ImportError:
-            raise P.ParamError("--dask needs the cluster extra: pip install 'armlab[cluster]'") from None
-        try:
-            client = Client(dask_address, timeout="15s")
-        except Exception as exc:  # any failure to connect is the address's fault here
-            raise P.ParamError(f"--dask {dask_address}: cannot connect ({type(exc).__name__}: {exc})") from None
-        try:
-            n = max(1, len(client.scheduler_info().get("workers", {})))
-            yield client.get_executor(), n
+            yield client.get_executor(), ClusterWatch(client, dask_address).threads()
         finally:
             client.close()
     elif workers <= 1:
         yield None, 1
     else:
-        from .sweep import _local_executor
+        from .lifeline import process_pool, terminate_workers
 
-        executor = _local_executor(workers)
+        executor = process_pool(workers)
         try:
             yield executor, workers
+        except BaseException:
+            terminate_workers(executor)  # a cancelled or failed tune does not wait for a chunk
+            raise
         finally:
             executor.shutdown(wait=True, cancel_futures=True)

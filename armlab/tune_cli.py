@@ -8,37 +8,16 @@ import json
 import os
 import shlex
 import sys
-from contextlib import contextmanager
 from pathlib import Path
 
 from . import params as P
+from .progress import add_progress_flag, progress_bar
 from .tune import (OBJECTIVES, TuneProblem, TuneResult, open_executor, optimise, parse_constraint,
                    parse_objective, parse_scenario, parse_tune, plan, run_scenarios)
 
 DEFAULT_OBJECTIVE = "worst-itae"
 TABLE_METRICS = ("iae_deg_s", "itae_deg_s2", "settling_time_s", "overshoot_pct", "oscillations",
                  "steady_state_error_deg", "diverged")
-
-
-@contextmanager
-def progress_bar(total: int, label: str, enabled: bool | None = None):
-    """Yields ``advance(n=1)`` drawing done/total and time left on stderr; ``enabled=None``
-    draws only on a terminal. Local adapter with armlab/progress.py's signature: the lead
-    points the import there when both are merged."""
-    if enabled is None:
-        enabled = sys.stderr.isatty()
-    if not enabled:
-        yield lambda n=1: None
-        return
-    from rich.console import Console
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
-
-    columns = (TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("trials"),
-               TimeElapsedColumn(), TextColumn("elapsed,"), TimeRemainingColumn(), TextColumn("left"))
-    with Progress(*columns, console=Console(stderr=True)) as bar:
-        task = bar.add_task(label, total=total)
-        yield lambda n=1: bar.advance(task, n)
 
 
 def problem_from_args(args) -> TuneProblem:
@@ -227,7 +206,9 @@ def cmd_tune(args) -> int:
     if out is not None:
         doc["files"] = write_outputs(out, doc, result, before, after)
     if args.json:
-        print(json.dumps(doc, allow_nan=False))
+        from .cli import emit_json
+
+        emit_json(args, doc)
     else:
         print(report_text(doc))
         for name, path in doc.get("files", {}).items():
@@ -253,8 +234,7 @@ def register_cli(sub) -> None:
     p.add_argument("--dask", metavar="ADDRESS", help="run the trials on this Dask scheduler instead")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.add_argument("--out", metavar="DIR", help="write history.csv, params.json, tune.json, before_after.png")
-    p.add_argument("--progress", action="store_true", default=None,
-                   help="draw the progress bar even when stderr is not a terminal")
+    add_progress_flag(p)
     from .cli import _add_values_args
 
     _add_values_args(p)  # the setting every trial starts from: its tuned values are "before"
