@@ -294,7 +294,7 @@ class MujocoScene:
 
     def _tendon_path(self, t: int) -> np.ndarray:
         """The tendon's wrap path with arcs around wrapping geoms, as TENDON_POINTS points."""
-        m, d = self.model, self.data
+        d = self.data
         adr, num = int(d.ten_wrapadr[t]), int(d.ten_wrapnum[t])
         xs = d.wrap_xpos.reshape(-1, 3)[adr:adr + num]
         objs = d.wrap_obj.reshape(-1)[adr:adr + num]  # (n, 2) in MuJoCo 4: flatten like wrap_xpos
