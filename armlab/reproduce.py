@@ -410,7 +410,7 @@ def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: fl
         "Notes. MuJoCo's `frictionloss` is a soft constraint: an arm inside the friction dead band still "
         "creeps toward equilibrium (C2 gives the rate), so EPC's 'steady' error shrinks with run length and the "
         "PID's last tenth of a degree is slow. FEPC's gains and the schemes' thresholds are not in the paper; "
-        "fig11/fig12 change k_v only (C6 shows the default gains too).",
+        "fig11/fig12 set k_l 0.5, k_v 4 (C6 shows the default gains too).",
         "",
         "## Plants",
         "",
