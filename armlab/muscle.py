@@ -133,6 +133,9 @@ class MuscleEval(NamedTuple):
     dv_da: float  # ∂vM/∂a at fixed lM and lMT, m/s
 
 
+_new_eval = tuple.__new__
+
+
 # --- One muscle ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class MuscleParams:
@@ -244,10 +247,10 @@ class MuscleModel:
         vmax = self.vmax_ms
         # lMT moves only the tendon: ∂F/∂lMT = fT'/(Ls cos α); a scales ṽ through (0.25 + 0.75a)
         # and a·fL
-        return MuscleEval(
+        return _new_eval(MuscleEval, (  # tuple.__new__: half the cost of MuscleEval(...) per step
             ft * self.f0, v * vmax, alpha, lt, (dv_df * df + dv_dafl * a * dfl) * vmax,
             dv_df * dft * self._inv_ls / cos_a * vmax, (0.75 * v / scale + dv_dafl * fl) * vmax,
-        )
+        ))
 
     def activation_rate(self, u: float, a: float) -> float:
         return activation_rate(u, a, self.tau_act, self.tau_deact)

@@ -145,7 +145,7 @@ class ArmSim:
         mujoco.mj_forward(self.model, self.data)
         a = activation or (MIN_ACTIVATION, MIN_ACTIVATION)
         self.act = [max(MIN_ACTIVATION, min(1.0, x)) for x in a]
-        lmt = self._lmt()
+        lmt = self._lmt_now = self._lmt()
         self.u = list(self.act)
         self.diverged = False
         self.message = ""
@@ -163,7 +163,7 @@ class ArmSim:
         return float(tl[self._tendon_ids[0]]), float(tl[self._tendon_ids[1]])
 
     def _evaluate(self) -> None:
-        lf, le = self._lmt()
+        lf, le = self._lmt_now = self._lmt()
         mf, me = self.muscles
         self._eval_f = mf.evaluate(self.act[0], self.lm[0], lf)
         self._eval_e = me.evaluate(self.act[1], self.lm[1], le)
@@ -178,6 +178,8 @@ class ArmSim:
         u_e = 0.0 if u_extensor < 0.0 else 1.0 if u_extensor > 1.0 else u_extensor
         self.u[0] = u_f
         self.u[1] = u_e
+        if self.substeps == 1:  # the default: no loop in the hot path
+            return self._physics_step(u_f, u_e)
         for _ in range(self.substeps):
             if not self._physics_step(u_f, u_e):
                 return False
@@ -190,7 +192,7 @@ class ArmSim:
         ef, ee = self._eval_f, self._eval_e
         t_before = data.time
         ctrl, ten, (tf, te) = self._ctrl, self._ten, self._tendon_ids
-        lmt_f, lmt_e = float(ten[tf]), float(ten[te])
+        lmt_f, lmt_e = self._lmt_now  # the lMT the cached evaluations were made at
         ctrl[self._act_ids[0]] = ef[0]
         ctrl[self._act_ids[1]] = ee[0]
         mujoco.mj_step2(model, data)
@@ -206,6 +208,7 @@ class ArmSim:
             lf = advance_fiber_length(lm[0], ef, new_f - lmt_f, af - act[0], mf.min_fiber_length, dt)
             le = advance_fiber_length(lm[1], ee, new_e - lmt_e, ae - act[1], me.min_fiber_length, dt)
             act[0], act[1], lm[0], lm[1] = af, ae, lf, le
+            self._lmt_now = new_f, new_e
             ef = self._eval_f = mf.evaluate(af, lf, new_f)
             ee = self._eval_e = me.evaluate(ae, le, new_e)
         except (OverflowError, ValueError, ZeroDivisionError) as exc:
