@@ -112,16 +112,19 @@ def _fmt(x) -> str:
     return "—" if x is None else f"{x:.3g}" if isinstance(x, float) else str(x)
 
 
+def row_cells(r: Convergence, keys: tuple[str, ...]) -> str:
+    """One run's markdown cells: controller, largest difference, each metric first / fine, verdict."""
+    cells = [f"{_fmt(r.metrics[k])} / {_fmt(r.fine_metrics[k])}" for k in keys]
+    verdict = "converged" if not r.failures() else "; ".join(r.failures())
+    return (f"{r.controller} | {r.max_angle_diff_deg:.3f} at {r.at_time_s:.2f} s | "
+            + " | ".join(cells) + f" | {verdict} |")
+
+
 def table(rows: list[Convergence]) -> str:
     """Markdown table: the main metrics at the model's step and at the fine one."""
     lines = ["| case | controller | max angle diff (deg) | overshoot % | rise s | settling s | verdict |",
              "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        m, f = r.metrics, r.fine_metrics
-        cells = [f"{_fmt(m[k])} / {_fmt(f[k])}" for k in ("overshoot_pct", "rise_time_s", "settling_time_s")]
-        verdict = "converged" if not r.failures() else "; ".join(r.failures())
-        lines.append(f"| {r.label} | {r.controller} | {r.max_angle_diff_deg:.3f} at {r.at_time_s:.2f} s | "
-                     + " | ".join(cells) + f" | {verdict} |")
+    lines += [f"| {r.label} | " + row_cells(r, ("overshoot_pct", "rise_time_s", "settling_time_s")) for r in rows]
     return "\n".join(lines)
 
 

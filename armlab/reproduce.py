@@ -370,7 +370,7 @@ def write_traces(path: Path, panels: list[Panel]) -> None:
 
 def convergence_section(checks: dict[str, list]) -> list[str]:
     """Markdown: every run behind each claim at the default step and at a 20× smaller one."""
-    from .convergence import FINE_FACTOR, MAX_ANGLE_DIFF_DEG
+    from .convergence import FINE_FACTOR, MAX_ANGLE_DIFF_DEG, row_cells
 
     lines = ["## Convergence", "",
              f"Every run above again with a {FINE_FACTOR}× smaller physics step (0.05 ms; the controllers at "
@@ -379,14 +379,8 @@ def convergence_section(checks: dict[str, list]) -> list[str]:
              "2 points of overshoot, 3 % of rise and settling time.", "",
              "| claim | run | controller | max angle diff (deg) | overshoot % | settling s (2 %) | steady error deg | verdict |",
              "|---|---|---|---|---|---|---|---|"]
-    fmt = lambda x: "—" if x is None else f"{x:.3g}"
-    for claim, rows in checks.items():
-        for r in rows:
-            m, f = r.metrics, r.fine_metrics
-            cells = [f"{fmt(m[k])} / {fmt(f[k])}" for k in ("overshoot_pct", "settling_time_s", "steady_state_error_deg")]
-            verdict = "converged" if not r.failures() else "; ".join(r.failures())
-            lines.append(f"| {claim} | {r.label} | {r.controller} | {r.max_angle_diff_deg:.3f} at {r.at_time_s:.2f} s | "
-                         + " | ".join(cells) + f" | {verdict} |")
+    keys = ("overshoot_pct", "settling_time_s", "steady_state_error_deg")
+    lines += [f"| {claim} | {r.label} | " + row_cells(r, keys) for claim, rows in checks.items() for r in rows]
     return lines + [""]
 
 
