@@ -45,13 +45,14 @@ class Ops(NamedTuple):
 
     exp: Callable[[Any], Any]
     absolute: Callable[[Any], Any]
+    any: Callable[[Any], bool]
     minimum: Callable[[Any, Any], Any]
     maximum: Callable[[Any, Any], Any]
     where: Callable[[Any, Any, Any], Any]
 
 
-SCALAR = Ops(math.exp, abs, min, max, lambda cond, x, y: x if cond else y)
-ARRAY = Ops(np.exp, np.abs, np.minimum, np.maximum, np.where)
+SCALAR = Ops(math.exp, abs, bool, min, max, lambda cond, x, y: x if cond else y)
+ARRAY = Ops(np.exp, np.abs, np.any, np.minimum, np.maximum, np.where)
 SERIES_BELOW = 1e-3  # |z| under which φ1, φ2 come from their Taylor series (cancellation)
 
 
@@ -70,6 +71,9 @@ def advance_activation(u, a, tau_act, tau_deact, dt: float, ops: Ops = SCALAR):
 def phi_weights(z, ops: Ops = SCALAR):
     """(φ1(z), φ2(z)) = ((e^z − 1)/z, (e^z − 1 − z)/z²); both → (1, 1/2) as z → 0."""
     small = ops.absolute(z) < SERIES_BELOW
+    if not ops.any(small):  # the common case: every fiber stiff enough for the closed form
+        ez = ops.exp(z)
+        return (ez - 1.0) / z, (ez - 1.0 - z) / (z * z)
     zz = ops.where(small, -1.0, z)  # a harmless stand-in where the series is used
     ez = ops.exp(zz)
     phi1 = ops.where(small, 1.0 + z * (0.5 + z * (1.0 / 6.0 + z / 24.0)), (ez - 1.0) / zz)
