@@ -34,8 +34,7 @@ class _Constants:
 
     def __init__(self, shape: tuple[int, ...]):
         values = {
-            "zero": 0.0, "one": 1.0, "sin_max": _SIN_MAX_PENNATION, "min_activation": M.MIN_ACTIVATION,
-            "act_base": 0.5, "act_slope": 1.5,
+            "zero": 0.0, "one": 1.0, "sin_max": _SIN_MAX_PENNATION,
             "fl_rate": -1.0 / M.FL_SHAPE_GAMMA, "fl_slope": -2.0 / M.FL_SHAPE_GAMMA,
             "pe_rate": _PE_RATE, "pe_scale": 1.0 / _E_KPE_M1, "pe_slope": _PE_RATE / _E_KPE_M1,
             "fv_a": 0.75, "fv_0": 0.25, "fv_upper": _FV_UPPER, "fv_flen": M.FV_FLEN,
@@ -64,8 +63,9 @@ class BatchMuscles:
 
     def evaluate(self, a: np.ndarray, lm: np.ndarray, lmt: np.ndarray) -> M.MuscleEval:
         """``MuscleModel.evaluate`` of every muscle; all arguments and fields (N, 2).
- Branches become masks; a branch's formula is only
-        used where the scalar code would take it, so the two agree to rounding. Written for
+
+        Branches become masks; a branch's formula is only used where the scalar code would
+        take it, so the two agree to rounding. Written for
         numpy's per-call cost, which dominates at these sizes: constants are (N, 2) arrays and
         temporaries are updated in place.
         """
@@ -164,17 +164,6 @@ class BatchMuscles:
         dv_da *= self.vmax_ms
         v *= self.vmax_ms
         return M.MuscleEval(ft * self.f0, v, alpha, lt, dv_dlm, dv_dlmt, dv_da)
-
-    def activation_rate(self, u: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """da/dt (1/s), (N, 2): ``muscle.activation_rate`` with both branches as arrays."""
-        k = self.consts.act_slope * a
-        k += self.consts.act_base
-        d = u - a
-        rise = self.tau_act * k
-        np.divide(d, rise, out=rise)
-        k *= d
-        k /= self.tau_deact
-        return np.where(u > a, rise, k)
 
 
 class BatchSim:

@@ -252,9 +252,6 @@ class MuscleModel:
             dv_df * dft * self._inv_ls / cos_a * vmax, (0.75 * v / scale + dv_dafl * fl) * vmax,
         ))
 
-    def activation_rate(self, u: float, a: float) -> float:
-        return activation_rate(u, a, self.tau_act, self.tau_deact)
-
     def static_residual(self, a: float, lm: float, lmt: float) -> float:
         """fT(lT) − (a·fL + fPE)·cos α: zero where the fiber at rest balances the tendon."""
         alpha = pennation_angle(lm, self.thickness)
