@@ -22,6 +22,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 
 PR_SET_PDEATHSIG, PR_SET_NAME = 1, 15  # <linux/prctl.h>
@@ -41,8 +42,8 @@ def _prctl(option: int, arg) -> bool:
 
 def _watch(parent_pid: int, poll_s: float) -> None:
     _prctl(PR_SET_NAME, THREAD_NAME)  # visible from outside: top -H, and the tests' readiness check
-    stop = threading.Event()
-    while not stop.wait(poll_s):
+    while True:
+        time.sleep(poll_s)
         if os.getppid() != parent_pid:
             os._exit(1)  # nobody is left to take our results; flush nothing, run no atexit
 
@@ -57,7 +58,7 @@ def die_with_parent(parent_pid: int, poll_s: float = POLL_S) -> None:
     _prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))  # the kernel's word: at once, even mid-C-call
     if os.getppid() != parent_pid:  # it died before we asked
         os._exit(1)
-    threading.Thread(target=_watch, args=(parent_pid, poll_s), name="armlab-lifeline", daemon=True).start()
+    threading.Thread(target=_watch, args=(parent_pid, poll_s), name=THREAD_NAME.decode(), daemon=True).start()
 
 
 def process_pool(workers: int) -> ProcessPoolExecutor:

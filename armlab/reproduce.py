@@ -9,6 +9,7 @@ function; nothing is tuned here. Output: ``report.md`` (the table), one PNG per 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import sys
 import time
@@ -18,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from . import params as P
-from .metrics import settling_time, trial_metrics as info
-from .presets import PRESETS, preset_values
+from .metrics import SETTLING_ABS_DEG, settling_time, trial_metrics as info
+from .presets import FEPC_LESS_DAMPED, PRESETS, preset_values
 from .progress import add_progress_flag, progress_bar
 from .solution_space import force_sheet, write_sheet_csv
 from .trial import Trial, run_trial
@@ -30,7 +31,7 @@ PAYLOAD_ERROR_KG = 0.2  # model errors of C2: a payload EPC doesn't know, streng
 STRENGTH_ERROR_PCT = 10.0
 D_SWEEP = (0.0002, 0.0085, 0.02)  # paper Fig. 9 (0.0085 is Table 1)
 GATES = {"settle gate": "settle", "error-only gate (5°)": "error", "ungated": "ungated"}  # C4, gsc.gate_mode
-WITHIN_DEG = 0.5  # C2/C3: time to within this of the target (the absolute settling band, DESIGN §4)
+WITHIN_DEG = SETTLING_ABS_DEG  # C2/C3: time to within this of the target (DESIGN §4)
 STILL_SPEED_DEG_S = 0.5  # "motion has ended" once |q̇| stays below this
 TAIL_S = 5.0  # window for "still fluctuating at the end"
 UNSTABLE_P2P_DEG = 0.5  # peak-to-peak over the tail that counts as not settled
@@ -40,6 +41,11 @@ SHEET_FORCE_N = 120.0  # paper Fig. 5b
 N_CLAIMS = 8  # C1–C8, as Reproduction.claims yields them
 # C2 and C3 share their runs (same duration); 40 s lets the PID remove a model error (issue 11)
 DURATION_S = {"C1": 10.0, "C2": 40.0, "C3": 40.0, "C4": 30.0, "C5": 30.0, "C6": 10.0, "C7": 30.0}
+
+
+def scaled_duration(duration_s: float, scale: float) -> float:
+    """A claim's run length under the quick setting's ``scale``, never below 1 s."""
+    return max(1.0, duration_s * scale)
 
 
 @dataclass(frozen=True)
@@ -109,7 +115,7 @@ class Reproduction:
     def run(self, controller: str, values: dict[str, float], duration_s: float) -> Trial:
         key = (controller, tuple(sorted(values.items())), duration_s)
         if key not in self._cache:
-            d = max(1.0, duration_s * self.scale)  # the quick setting keeps at least 1 s
+            d = scaled_duration(duration_s, self.scale)
             self._cache[key] = run_trial(values, controller, d, record_every=RECORD_EVERY)
         return self._cache[key]
 
@@ -392,7 +398,7 @@ def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: fl
         f"`armlab reproduce{' --quick' if quick else ''}` — {wall_s:.1f} s wall. Target 75°, start 0°, "
         "antagonist activation 0.1, Table 1 gains, unless a row says otherwise. Each claim is run under "
         "arm26 (the physiological plant) and under the preset built to show it. Run lengths: "
-        + ", ".join(f"{c} {max(1.0, d * scale):g} s" for c, d in DURATION_S.items()) + ".",
+        + ", ".join(f"{c} {scaled_duration(d, scale):g} s" for c, d in DURATION_S.items()) + ".",
         "",
         "| claim | preset | measured | verdict | why |",
         "|---|---|---|---|---|",
@@ -404,7 +410,8 @@ def write_report(out: Path, rows: list[Row], figures: dict[str, str], wall_s: fl
         "Notes. MuJoCo's `frictionloss` is a soft constraint: an arm inside the friction dead band still "
         "creeps toward equilibrium (C2 gives the rate), so EPC's 'steady' error shrinks with run length and the "
         "PID's last tenth of a degree is slow. FEPC's gains and the schemes' thresholds are not in the paper; "
-        "fig11/fig12 set k_l 0.5, k_v 4 (C6 shows the default gains too).",
+        "fig11/fig12 set " + ", ".join(f"{k.split('.')[1]} {v:g}" for k, v in FEPC_LESS_DAMPED.items())
+        + " (C6 shows the default gains too).",
         "",
         "## Plants",
         "",
@@ -459,16 +466,16 @@ def converged_runs(runs: dict[str, list], scale: float) -> dict[str, list]:
     """Each claim's (label, trial) runs against their fine-step limit, batched by duration."""
     from .convergence import compare_trials
 
-    by_duration: dict[float, list] = {}
-    for claim, labelled in runs.items():
-        d = max(1.0, DURATION_S[claim] * scale)
-        by_duration.setdefault(d, []).extend((claim, label, tr) for label, tr in labelled)
-    out: dict[str, list] = {claim: [] for claim in runs}
-    for d, items in by_duration.items():
-        rows = compare_trials([(f"{label}", tr) for _, label, tr in items], d)
-        for (claim, _, _), row in zip(items, rows):
-            out[claim].append(row)
-    return out
+    by_duration: dict[float, dict[int, "Trial"]] = {}  # the cache shares trials between claims:
+    for claim, labelled in runs.items():               # each distinct one is checked once
+        by_duration.setdefault(scaled_duration(DURATION_S[claim], scale), {}).update(
+            (id(tr), tr) for _, tr in labelled)
+    checked: dict[int, object] = {}
+    for d, trials in by_duration.items():
+        rows = compare_trials([(str(i), tr) for i, tr in trials.items()], d)
+        checked.update(zip(trials, rows))
+    return {claim: [dataclasses.replace(checked[id(tr)], label=label) for label, tr in labelled]
+            for claim, labelled in runs.items()}
 
 
 def cmd_reproduce(args) -> int:

@@ -231,8 +231,8 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
                             continue
                         except BaseException as exc:
                             if watch is not None and not watch.scheduler_up():
-                                watch.check(force=True)  # raises once the scheduler stays away
-                                broken = True  # else: it came back; submit what is missing
+                                watch.check(force=True)  # raises once the scheduler stays away; if it came
+                                # back, the outer loop resubmits what is missing
                                 continue
                             if not _lost_worker(exc):  # the chunk itself failed: again would fail again
                                 raise

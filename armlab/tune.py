@@ -28,7 +28,6 @@ path ``armlab run`` takes, for the before/after report that ``armlab run --set .
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from concurrent.futures import FIRST_COMPLETED, Executor, wait
@@ -39,9 +38,9 @@ from typing import Callable, Iterator, Mapping
 import numpy as np
 
 from . import params as P
-from .controllers import CONTROLLERS
+from .controllers import CONTROLLERS, PLANT_GROUPS, in_plant_groups
 from .metrics import KEYS
-from .sweep import MAX_CHUNK, METRIC_COLUMNS, Axis, run_chunk
+from .sweep import MAX_CHUNK, METRIC_COLUMNS, Axis, grid_points, run_chunk
 
 ERROR_SPAN_DEG = P.BY_NAME["target_deg"].hi - P.BY_NAME["target_deg"].lo  # largest |e| in range
 OBJECTIVE_METRICS = {"iae": "iae_deg_s", "itae": "itae_deg_s2", "settling": "settling_time_s"}
@@ -51,7 +50,6 @@ WORST_TIE_BREAK = 1e-6  # weight of the mean in a worst- objective's score
 MIN_POPULATION = 5  # scipy's smallest population
 POPULATION_PER_PARAM = 15  # scipy's default popsize
 MIN_GENERATIONS = 10  # a small budget shrinks the population before the generations
-SHARED_GROUPS = ("target", "plant", "activation")  # every controller runs with these (and muscle.*)
 
 
 @dataclass(frozen=True)
@@ -165,10 +163,10 @@ class TuneProblem:
         for name in set(names):
             if names.count(name) > 1:
                 raise P.ParamError(f"{name} is given more than once (--tune and --scenario parameters are distinct)")
-        reads = set(cls.groups) | set(SHARED_GROUPS)
+        reads = set(cls.groups) | {g for g in PLANT_GROUPS if not g.endswith(".")}
         for b in self.bounds:
             group = P.BY_NAME[b.name].group
-            if group not in reads and not group.startswith("muscle."):
+            if group not in cls.groups and not in_plant_groups(group):
                 raise P.ParamError(f"--tune {b.name}: {self.controller} does not read it "
                                    f"(it reads the groups {', '.join(sorted(reads))}, muscle.*)")
 
@@ -186,7 +184,7 @@ class TuneProblem:
         return {n: float(self.base[n]) for n in self.names}
 
     def scenario_points(self) -> list[tuple[float, ...]]:
-        return list(itertools.product(*(a.values for a in self.scenarios)))  # [()] without scenarios
+        return grid_points(list(self.scenarios))  # [()] without scenarios
 
     def scenario_dicts(self) -> list[dict[str, float]]:
         return [dict(zip(self.scenario_names, p)) for p in self.scenario_points()]
@@ -276,7 +274,7 @@ def _metrics(cells: list) -> dict:
     m = dict(zip(METRIC_COLUMNS, cells))
     if m.get("diverged") is None:
         m["diverged"] = True
-        m["error"] = str(cells[-1]) if len(cells) > len(METRIC_COLUMNS) else "no metrics"
+        m["error"] = str(cells[-1])  # run_chunk's rows always end with the error cell
     return m
 
 

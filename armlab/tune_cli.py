@@ -58,8 +58,6 @@ def _label(scenario: dict[str, float]) -> str:
 def _cell(v) -> str:
     if v is None:
         return "—"
-    if isinstance(v, bool):
-        return str(v)
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
@@ -155,18 +153,15 @@ def write_outputs(out: Path, doc: dict, result: TuneResult, before, after) -> di
     write_history(files["history"], result)
     after_values = P.resolve(result.problem.base, result.best.values)
     files["params"].write_text(params_json(after_values, result.problem.controller))
+    from .figures import plot_tune  # imports matplotlib (the [report] extra) only when it draws
+
     try:
-        from .figures import plot_tune
-    except ImportError:  # matplotlib is the [report] extra
-        plot_tune = None
-    if plot_tune is not None:
-        try:
-            files["figure"] = plot_tune(out / "before_after.png", before, after,
-                                        f"{doc['controller']}: {doc['objective']} {doc['before']['objective']:.4g}"
-                                        f" → {doc['after']['objective']:.4g}")
-        except ImportError:
-            print("armlab: before/after figure skipped: pip install 'armlab[report]' for matplotlib",
-                  file=sys.stderr)
+        files["figure"] = plot_tune(out / "before_after.png", before, after,
+                                    f"{doc['controller']}: {doc['objective']} {doc['before']['objective']:.4g}"
+                                    f" → {doc['after']['objective']:.4g}")
+    except ImportError:
+        print("armlab: before/after figure skipped: pip install 'armlab[report]' for matplotlib",
+              file=sys.stderr)
     paths = {k: str(v) for k, v in files.items()}
     files["report"].write_text(json.dumps({**doc, "files": paths}, indent=1))
     return paths

@@ -5,8 +5,8 @@ range, MuJoCo against OpenSim's wrapped path. Dynamics: a set of cases whose exc
 constant (the ``constant`` controller from several angles, EPC's step to (a*, a_ant) on the
 physiological and the figure plants), each run by armlab as a normal trial and by OpenSim's
 ``Thelen2003Muscle`` integrated to a tight tolerance — the dt → 0 solution of the same
-equations — and compared at armlab's recorded rows. Optionally armlab runs a second time at a
-finer physics step, which shows how much of the difference is armlab's time step.
+equations — and compared at armlab's recorded rows. armlab also runs at a 20× finer physics step (``--fine-dt``;
+0 turns it off), which shows how much of the difference is armlab's time step.
 
 Friction is 0 in every case: OpenSim has no simple equivalent of MuJoCo's ``frictionloss``.
 OpenSim does not enforce the joint range either; a case that reaches MuJoCo's limits is flagged.
@@ -21,14 +21,16 @@ import mujoco
 import numpy as np
 
 from . import params as P
+from .convergence import FINE_FACTOR
 from .metrics import step_info
 from .plant import MUSCLES, apply_plant_params, load_model, moment_arms, plant_values
 from .presets import preset_values
 from .progress import add_progress_flag, progress_bar
+from .sim import CONTROL_PERIOD_S
 from .trial import Trial, run_trial
 
 GEOMETRY_ANGLES_DEG = tuple(range(0, 131, 5))
-FINE_DT_S = 5e-5  # the finest step of issue 10's convergence table
+FINE_DT_S = CONTROL_PERIOD_S / FINE_FACTOR  # the fine step of armlab converge: 0.05 ms
 NO_FRICTION = "friction_loss 0 in every case (OpenSim has no simple equivalent of MuJoCo's frictionloss)"
 
 
@@ -129,11 +131,6 @@ def constant_excitation(trial: Trial) -> tuple[float, float]:
     return float(u[0, 0]), float(u[0, 1])
 
 
-def fine_trial(values: dict[str, float], controller: str, duration_s: float, model_path, dt_s: float) -> Trial:
-    """The same trial at physics step ``dt_s``, the controller still at 1 kHz, rows 1 ms apart."""
-    return run_trial(values, controller, duration_s, model_path, physics_dt=dt_s)
-
-
 def compare(trial: Trial, reference, target_deg: float | None) -> dict:
     """Largest differences of an armlab trial from the OpenSim run sampled at its rows (up to
     armlab's last row, should it have diverged)."""
@@ -194,7 +191,7 @@ def run_case(case: Case, duration_s: float, model_path=None, fine_dt_s: float | 
         "armlab": {"dt_s": _physics_dt(model_path), **compare(trial, reference, target)},
     }
     if fine_dt_s:
-        fine = fine_trial(values, case.controller, duration_s, model_path, fine_dt_s)
+        fine = run_trial(values, case.controller, duration_s, model_path, physics_dt=fine_dt_s)
         out["armlab_fine"] = {"dt_s": fine_dt_s, **compare(fine, reference, target)}
     return out
 

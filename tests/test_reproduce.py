@@ -104,10 +104,10 @@ def test_convergence_table_holds_each_run_to_its_fine_step_limit():
     from armlab.reproduce import convergence_section, converged_runs
     from armlab.trial import run_trial
 
-    runs = {"C1": [("fig6: friction 0", run_trial(P.resolve({"friction_loss": 0.0, "payload_kg": 0.5}), "epc", 1.0)),
+    runs = {"C1": [("less damped: friction 0", run_trial(P.resolve({"friction_loss": 0.0, "payload_kg": 0.5}), "epc", 1.0)),
                    ("arm26", run_trial(P.resolve({}), "epc", 1.0))]}
     checks = converged_runs(runs, scale=1 / 10)  # C1's 10 s cut to the 1 s these ran
-    assert [r.label for r in checks["C1"]] == ["fig6: friction 0", "arm26"]
+    assert [r.label for r in checks["C1"]] == ["less damped: friction 0", "arm26"]
     assert all(r.fine_dt_ms == 0.05 and r.failures() == [] for r in checks["C1"])
     table = [ln for ln in convergence_section(checks) if ln.startswith("| C1 |")]
     assert len(table) == 2 and all(ln.endswith("| converged |") for ln in table)

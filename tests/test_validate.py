@@ -68,7 +68,7 @@ def test_geometry_and_body_match_mujoco_at_every_angle():
         torque = [r["gravity_torque_Nm"] for r in g["rows"]]
         assert max(torque) == torque[18] > 0  # 90 deg
         inertia[payload] = g["inertia_kgm2"]
-    # the figure plant's payload 33 cm from the joint is in OpenSim's body too (it matched above)
+    # a 1 kg payload 33 cm from the joint is in OpenSim's body too (it matched above)
     assert inertia[1.0] - inertia[0.0] > 0.1
 
 

@@ -36,12 +36,17 @@ PLANT_GROUPS = ("target", "plant", "activation", "muscle.")
 PLANT_PARAMS = ("model_error.payload_kg",)
 
 
+def in_plant_groups(group: str) -> bool:
+    """Whether parameter group ``group`` is one of :data:`PLANT_GROUPS` ('muscle.' a prefix)."""
+    return any(group == g or (g.endswith(".") and group.startswith(g)) for g in PLANT_GROUPS)
+
+
 def parameter_matters(name: str, controller: str) -> bool:
     """Whether parameter ``name`` can change a run of ``controller``: the plant uses it, or the
     controller reads its group (``Controller.groups``)."""
     from ..params import BY_NAME
 
     group = BY_NAME[name].group
-    if name in PLANT_PARAMS or any(group == g or (g.endswith(".") and group.startswith(g)) for g in PLANT_GROUPS):
+    if name in PLANT_PARAMS or in_plant_groups(group):
         return True
     return group in getattr(CONTROLLERS.get(controller), "groups", ())

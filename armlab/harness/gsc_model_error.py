@@ -44,7 +44,7 @@ def measure(controller: str, grid, duration_s: float) -> list[dict]:
         rows.append({
             "controller": controller, "target": target, "error": label, "diverged": div,
             "final": m["steady_state_error_deg"],
-            "t05": None if div else settling_time(result["time"], err, 0.5),
+            "t05": m["settling_time_abs_s"],  # the absolute 0.5° settling band (None if diverged)
             "t03": None if div else settling_time(result["time"], err, 0.3),
             "overshoot": m["overshoot_pct"],
         })

@@ -17,7 +17,7 @@ from pathlib import Path
 import viser
 
 from .. import params as P
-from ..controllers import CONTROLLERS
+from ..controllers import CONTROLLERS, in_plant_groups
 from ..controllers.gsc import BANDS
 from . import exchange, page_hook
 from .loop import SPEED_RANGE, TRIAL_RANGE_S, LabLoop, LabStatus
@@ -41,7 +41,6 @@ GROUP_TITLES = {
     "fepc": "FEPC length feedback",
     "scheme": "Segmented scheme",
 }
-ALWAYS_SHOWN = ("target", "plant", "activation", "muscle.")  # groups every controller runs with
 UNIT_SUFFIXES = ("_deg", "_s", "_kg", "_pct", "_deg_s")
 NO_PRESET = "(choose a preset)"
 
@@ -70,10 +69,6 @@ def group_home(group: str) -> str:
     if group == "activation" or group.startswith("muscle."):
         return "muscles"
     return "controller"
-
-
-def always_shown(group: str) -> bool:
-    return any(group == g or (g.endswith(".") and group.startswith(g)) for g in ALWAYS_SHOWN)
 
 
 def load_help(static_dir: Path) -> str:
@@ -133,7 +128,8 @@ class LabControls:
                                marks=((lo, f"{lo:g}"), (1.0, "1"), (5.0, "5"), (hi, f"{hi:g}")),
                                hint="simulated seconds per wall-clock second")
         speed.on_update(lambda e: self._guard(e, self.loop.set_speed, speed.value))
-        self.trial_len = gui.add_number("Trial length (s)", 5.0, min=0.1, max=120.0, step=0.1)
+        lo, hi = TRIAL_RANGE_S
+        self.trial_len = gui.add_number("Trial length (s)", 5.0, min=lo, max=hi, step=0.1)
         self._kept_trial_len = 5.0
         self.trial_len.on_update(lambda e: self._on_trial_len(e))
         trial = gui.add_button("Run trial", icon=viser.Icon.PLAYER_TRACK_NEXT,
@@ -416,7 +412,7 @@ class LabControls:
         cls = CONTROLLERS.get(name)
         groups = set(getattr(cls, "groups", ()))
         for group, folder in self.folders.items():
-            folder.visible = always_shown(group) or group in groups
+            folder.visible = in_plant_groups(group) or group in groups
         self.summary_md.content = f"*{getattr(cls, 'summary', '')}*" if cls else ""
 
     def notify_all(self, title: str, body: str, kind: str) -> None:

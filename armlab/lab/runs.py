@@ -164,7 +164,3 @@ class RunShelf:
             if len(self._runs) != before:
                 self.version += 1
 
-    def clear(self) -> None:
-        with self._lock:
-            self._runs = []
-            self.version += 1

@@ -105,6 +105,7 @@ class MujocoScene:
         self._reach_geoms = [g for g in self.geoms if int(model.geom_bodyid[g]) in self.ghosts]
         self._add_dial()
         self.frame_camera()
+        self._drag_frame = self._hinge_frame()
 
     # --- building ------------------------------------------------------------------------------
     def _name(self, kind, i: int) -> str:
@@ -238,15 +239,22 @@ class MujocoScene:
             if int(self.model.geom_bodyid[g]) in self.moving and hasattr(handles[0], "on_drag"):
                 handles[0].on_drag(callback)
 
+    def _hinge_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(anchor, unit axis, moving part's direction at angle 0 in the plane of motion), world;
+        fixed by the model, so computed once rather than in every drag callback."""
+        scratch = mujoco.MjData(self.model)
+        tip0 = self._reach(scratch, 0.0)
+        anchor, axis = scratch.xanchor[self.index.joint].copy(), scratch.xaxis[self.index.joint].copy()
+        axis = axis / np.linalg.norm(axis)
+        d0 = tip0 - anchor
+        return anchor, axis, d0 - np.dot(d0, axis) * axis
+
     def angle_of(self, point) -> float:
         """The joint angle (rad) at which the moving part's direction from the hinge points at
         ``point`` (world), measured in the plane of motion: where a pointer pulls the arm to."""
-        scratch = mujoco.MjData(self.model)
-        tip0 = self._reach(scratch, 0.0)
-        anchor, axis = scratch.xanchor[self.index.joint], scratch.xaxis[self.index.joint]
-        axis = axis / np.linalg.norm(axis)
-        d0, v = tip0 - anchor, np.asarray(point, dtype=float) - anchor
-        d0, v = d0 - np.dot(d0, axis) * axis, v - np.dot(v, axis) * axis
+        anchor, axis, d0 = self._drag_frame
+        v = np.asarray(point, dtype=float) - anchor
+        v = v - np.dot(v, axis) * axis
         return math.atan2(float(np.dot(axis, np.cross(d0, v))), float(np.dot(d0, v)))
 
     # --- per frame -----------------------------------------------------------------------------
