@@ -311,3 +311,47 @@ def test_tiny_and_huge_values_are_labelled_readably():
     assert labelled_value(gain, 1.2e-7).endswith("= 1.2e-7")
     assert labelled_value(units, 1e6).endswith("= 1e6")
     assert "=" not in labelled_value(P.BY_NAME["target_deg"], 75.0)  # the box shows 75 readably
+
+
+def test_a_run_copied_while_the_controller_changes_is_of_one_run():
+    """Keep, download and lessons copy the run from the GUI's thread while the loop may restart
+    it: the rows' controller columns must be those of the controller the copy names."""
+    loop = LabLoop(controller="epc").start()
+    try:
+        loop.set_speed(10.0)
+        loop.play()
+        stop = threading.Event()
+
+        def switch():
+            names = ("epc", "fepc", "epc-gsc")
+            for k in range(400):
+                if stop.is_set():
+                    return
+                loop.set_controller(names[k % len(names)])
+                time.sleep(0.002)
+
+        switcher = threading.Thread(target=switch)
+        switcher.start()
+        copies = []
+        try:
+            while switcher.is_alive():
+                copies.append(loop.current_run())
+        finally:
+            stop.set()
+            switcher.join()
+        signals = {}
+        for name in ("epc", "fepc", "epc-gsc"):
+            ctrl = CONTROLLERS[name]()
+            ctrl.reset(P.resolve({}), None)
+            signals[name] = {f"ctrl.{k}" for k in ctrl.signals()}
+        assert signals["epc"] != signals["fepc"] != signals["epc-gsc"]
+        seen = set()
+        for run in copies:
+            want = signals[run.controller]
+            have = {c for c in run.columns if c.startswith("ctrl.")}
+            assert have == want, (run.controller, sorted(have))
+            assert run.rows.shape[1] == len(run.columns)
+            seen.add(run.controller)
+        assert len(seen) >= 2, "the controller never changed while copying"
+    finally:
+        loop.stop()

@@ -333,11 +333,14 @@ class LabControls:
 
     # Downloads: built in memory from this panel's own loop, sent to the asking tab only.
     def _download_csv(self, event) -> None:
-        s = self.loop.status()
-        columns, rows = self.loop.record.table()
-        text = table_csv(columns, rows, s.controller, s.values, self.loop.step_metrics(),
-                         self.loop.disturbance_metrics())
-        send_download(event.client, csv_name(s.controller, time.time()), text.encode())
+        try:
+            run = self.loop.current_run()
+        except P.ParamError as exc:
+            tell(event.client, "Not downloaded", str(exc), "yellow")
+            return
+        text = table_csv(run.columns, run.rows, run.controller, run.values, run.step_metrics,
+                         run.disturbance_metrics)
+        send_download(event.client, csv_name(run.controller, time.time()), text.encode())
 
     def _download_json(self, event) -> None:
         s = self.loop.status()

@@ -99,8 +99,8 @@ def run_lesson(lesson: Lesson, loop: LabLoop, shelf: RunShelf, timeout_s: float 
         if not done or not s.whole_run:
             raise P.ParamError(f"lesson '{lesson.name}': {side.label} did not finish"
                                + (f" ({s.paused_reason})" if s.paused_reason else ""))
-        columns, rows = loop.record.table()
-        shelf.keep(columns, rows, side.controller, s.values, loop.step_metrics(), loop.disturbance_metrics(),
-                   name=side.label)
+        run = loop.current_run()
+        shelf.keep(run.columns, run.rows, run.controller, run.values, run.step_metrics,
+                   run.disturbance_metrics, name=side.label)
         kept.append(side.label)
     return kept

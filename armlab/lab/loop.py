@@ -77,6 +77,19 @@ class LabStatus:
     setting: int  # increases when the controls must be resynced: preset, upload, a refused value
     version: int  # increases whenever anything above changes
     pid_band: int = -1  # the GSC family: 0 = PID not acting, 1–3 = its Table 1 band; -1 = no PID
+    run: int = 0  # the record's generation: increases with every new run
+
+
+@dataclass(frozen=True)
+class RunCopy:
+    """The current run read as one: its rows and the setting and metrics that belong to them."""
+
+    columns: list[str]
+    rows: np.ndarray  # (n, len(columns)), one row per 10 ms
+    controller: str
+    values: dict[str, float]
+    step_metrics: dict | None
+    disturbance_metrics: dict | None
 
 
 @dataclass
@@ -311,6 +324,21 @@ class LabLoop:
             except queue.Empty:
                 return out
 
+    def current_run(self, attempts: int = 50) -> RunCopy:
+        """The current run's rows, controller, values and metrics, all of one run.
+
+        Read from another thread while the loop may start a new run: a copy whose rows and
+        status disagree on the run is read again (the loop publishes right after a reset).
+        """
+        for _ in range(attempts):
+            s = self._status
+            generation, columns, rows = self.record.generation_table()
+            step, push = self.step_metrics(), self.disturbance_metrics()
+            if generation == s.run == self._status.run == self.record.generation:
+                return RunCopy(columns, rows, s.controller, s.values, step, push)
+            time.sleep(0.005)
+        raise P.ParamError("the run kept restarting while it was being copied; try again")
+
     def run_table(self) -> tuple[list[str], np.ndarray]:
         """The current run as ``armlab run --csv`` has it: (columns, rows), one row per 10 ms."""
         columns, rows = self.record.table()
@@ -489,6 +517,7 @@ class LabLoop:
             dropped_s=self._dropped,
             steps=self._steps, setting=self._setting, version=self._version,
             pid_band=int(self._ctrl.signals()["band"]) if "band" in self._signal_names else -1,
+            run=self.record.generation,
         )
 
     def _fail(self, title: str, message: str, exc: BaseException) -> None:

@@ -20,6 +20,7 @@ class RunRecord:
         self._buf = np.empty((capacity, len(self.columns)))
         self._start = 0  # index of the oldest row in the ring
         self._count = 0
+        self.generation = 0  # increases at every clear(): which run the rows belong to
         self._lock = threading.RLock()
 
     def __len__(self) -> int:
@@ -47,6 +48,7 @@ class RunRecord:
                 self._buf = np.empty((self.capacity, len(self.columns)))
             self._start = 0
             self._count = 0
+            self.generation += 1
 
     def _order(self, last: int | None = None) -> np.ndarray:
         """Ring indices of the newest ``last`` rows (all when None), oldest first; under the lock."""
@@ -63,6 +65,11 @@ class RunRecord:
         """(columns, rows) read together, so a reset in between cannot mismatch them."""
         with self._lock:
             return list(self.columns), self.rows(last)
+
+    def generation_table(self) -> tuple[int, list[str], np.ndarray]:
+        """(generation, columns, rows) read together: a reader can tell which run it copied."""
+        with self._lock:
+            return self.generation, list(self.columns), self.rows()
 
     def since(self, column: str, value: float,
               columns: tuple[str, ...] | None = None) -> tuple[list[str], np.ndarray]:

@@ -37,11 +37,10 @@ class KeptRunsPanel:
                 self.slots.append((name, shown, acts))
 
     def _keep(self, event) -> None:
-        s = self.loop.status()
-        columns, rows = self.loop.record.table()
         try:
-            run = self.runs.keep(columns, rows, s.controller, s.values, self.loop.step_metrics(),
-                                 self.loop.disturbance_metrics())
+            now = self.loop.current_run()
+            run = self.runs.keep(now.columns, now.rows, now.controller, now.values, now.step_metrics,
+                                 now.disturbance_metrics)
         except P.ParamError as exc:
             tell(event.client, "Not kept", str(exc), "yellow")
             return

@@ -126,8 +126,9 @@ class SweepPanel:
             s = self.loop.status()
             self.runner.start(s.controller, self._axes(), s.values, float(self.duration.value))
             self._controller = s.controller
-            if self._warn():
-                tell(event.client, "Sweep started, but", self._warn().replace("**", "").replace("`", "").lstrip("⚠ "),
+            warning = self._warn()
+            if warning:
+                tell(event.client, "Sweep started, but", warning.replace("**", "").replace("`", "").lstrip("⚠ "),
                      "yellow")
         except P.ParamError as exc:
             tell(event.client, "Sweep not started", str(exc), "yellow")
