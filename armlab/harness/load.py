@@ -18,7 +18,9 @@ import json
 import os
 import statistics
 import subprocess
+import re
 import sys
+import threading
 import time
 
 WARMUP_S = 3.0
@@ -34,29 +36,47 @@ def rss_mb(pid: int | str = "self") -> float:
     return float("nan")
 
 
+def thread_cpu_s() -> dict[str, float]:
+    """CPU seconds used so far by this process's Python threads, summed by name (a pool's
+    numbered workers, e.g. ThreadPoolExecutor-0_3, as one)."""
+    out: dict[str, float] = {}
+    for t in threading.enumerate():
+        try:
+            cpu = time.clock_gettime(time.pthread_getcpuclockid(t.ident))
+        except (OSError, AttributeError, TypeError):  # gone meanwhile, or not Linux
+            continue
+        name = re.sub(r"[-_]?\d+(_\d+)?$", "", t.name) or t.name
+        out[name] = out.get(name, 0.0) + cpu
+    return out
+
+
 # --- the child process: tabs ------------------------------------------------------------------------
 def _tabs_main(url: str, n: int) -> int:
     """Open ``n`` tabs; on stdin 'mark' start counting, on 'report' print rates and exit."""
     from .wsclient import TabPool
 
     pool = TabPool()
-    tabs = [pool.open(url) for _ in range(n)]
+    tabs = [pool.open(url, count_kinds=(i == 0)) for i in range(n)]  # one tab says what the bytes carry
     print("opened", flush=True)
     marks = None
     for line in sys.stdin:
         cmd = line.strip()
         if cmd == "mark":
             marks = (time.perf_counter(), time.process_time(),
-                     [(len(t.state.frames), len(t.state.plots), t.state.bytes_in) for t in tabs])
+                     [(len(t.state.frames), len(t.state.plots), t.state.bytes_in) for t in tabs],
+                     dict(tabs[0].state.bytes_by_kind) if tabs else {})
         elif cmd == "report":
-            w0, c0, counts = marks
+            w0, c0, counts, kinds0 = marks
             wall, cpu = time.perf_counter() - w0, time.process_time() - c0
             per = [{"frames_per_s": round((len(t.state.frames) - f) / wall, 1),
                     "plots_per_s": round((len(t.state.plots) - p) / wall, 1),
                     "kbytes_per_s": round((t.state.bytes_in - b) / wall / 1024, 1),
                     "full": bool(t.state.modals)}
                    for t, (f, p, b) in zip(tabs, counts)]
-            print(json.dumps({"tabs": per, "client_cpu": round(cpu / wall, 3)}), flush=True)
+            kinds = {k: round((v - kinds0.get(k, 0)) / wall / 1024, 2)
+                     for k, v in (tabs[0].state.bytes_by_kind.items() if tabs else ())}
+            kinds = dict(sorted(((k, v) for k, v in kinds.items() if v > 0), key=lambda kv: -kv[1]))
+            print(json.dumps({"tabs": per, "client_cpu": round(cpu / wall, 3), "kinds": kinds}), flush=True)
             break
     pool.close_all()
     return 0
@@ -98,9 +118,10 @@ def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
         child.stdin.flush()
         st0 = {k: s.loop.status() for k, s in sessions.items()}
         f0 = {k: (s.frames, s.plot_updates) for k, s in sessions.items()}
-        w0, c0 = time.perf_counter(), time.process_time()
+        w0, c0, th0, load0 = time.perf_counter(), time.process_time(), thread_cpu_s(), os.getloadavg()
         time.sleep(seconds)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        th1, load1 = thread_cpu_s(), os.getloadavg()
         st1 = {k: s.loop.status() for k, s in sessions.items()}
         child.stdin.write("report\n")
         child.stdin.flush()
@@ -109,6 +130,7 @@ def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
         sent = {k: ((s.frames - f0[k][0]) / wall, (s.plot_updates - f0[k][1]) / wall / 4)
                 for k, s in sessions.items()}
         dropped = {k: st1[k].dropped_s - st0[k].dropped_s for k in sessions}
+        sim_s = sum(st1[k].snapshot.time - st0[k].snapshot.time for k in sessions)
         rss1 = rss_mb()
     finally:
         if child.poll() is None:
@@ -136,7 +158,19 @@ def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
         "tab_frames_per_s": spread(t["frames_per_s"] for t in served),
         "tab_plots_per_s": spread(t["plots_per_s"] for t in served),
         "tab_kbytes_per_s": spread(t["kbytes_per_s"] for t in served),
+        "tab_kbytes_per_s_by_kind": tabs.get("kinds", {}),  # the first tab's, split by what they carry
         "server_cpu_cores": round(cpu / wall, 3),
+        "server_cpu_cores_per_session": round(cpu / wall / max(len(sessions), 1), 4),
+        # per simulated second of one session: what a session costs at x1 however busy the machine
+        # (a starved run simulates less and draws less; this figure stays comparable)
+        "server_cpu_ms_per_session_sim_s": round(1000 * cpu / max(sim_s, 1e-9), 2),
+        "server_cpu_ms_per_session_sim_s_by_thread": dict(sorted(
+            ((k, round(1000 * (v - th0.get(k, 0.0)) / max(sim_s, 1e-9), 2)) for k, v in th1.items()
+             if v - th0.get(k, 0.0) > 0.005 * wall), key=lambda kv: -kv[1])),
+        "server_cpu_cores_by_thread": dict(sorted(
+            ((k, round((v - th0.get(k, 0.0)) / wall, 3)) for k, v in th1.items() if v - th0.get(k, 0.0) > 0.005 * wall),
+            key=lambda kv: -kv[1])),
+        "load_average_1min": [round(load0[0], 2), round(load1[0], 2)],
         "client_process_cpu_cores": tabs["client_cpu"],
         "server_rss_mb": round(rss1, 1),
         "server_rss_growth_mb": round(rss1 - rss0, 1),
@@ -157,8 +191,14 @@ def format_load(r: dict) -> str:
         f"  scene frames/s at each tab   {s(r['tab_frames_per_s'])}",
         f"  plot refreshes/s at each tab {s(r['tab_plots_per_s'])}",
         f"  data received per tab        {s(r['tab_kbytes_per_s'], ' KB/s')}",
+        f"    of which (first tab)       {', '.join(f'{k} {v:g}' for k, v in r['tab_kbytes_per_s_by_kind'].items())} KB/s",
         f"  frames/s sent per session    {s(r['server_frames_per_s_per_session'])}",
-        f"  server CPU                   {r['server_cpu_cores']:.2f} cores (tabs' process: {r['client_process_cpu_cores']:.2f})",
+        f"  server CPU                   {r['server_cpu_cores']:.2f} cores, {r['server_cpu_cores_per_session']:.4f} per session "
+        f"(tabs' process: {r['client_process_cpu_cores']:.2f})",
+        f"    by thread                  {', '.join(f'{k} {v:g}' for k, v in r['server_cpu_cores_by_thread'].items())}",
+        f"  server CPU per session       {r['server_cpu_ms_per_session_sim_s']:g} ms per simulated s "
+        f"({', '.join(f'{k} {v:g}' for k, v in r['server_cpu_ms_per_session_sim_s_by_thread'].items())})",
+        f"  load average (1 min)         {r['load_average_1min'][0]:g} at the start, {r['load_average_1min'][1]:g} at the end",
         f"  server memory                {r['server_rss_mb']:.0f} MB resident (+{r['server_rss_growth_mb']:.0f} MB)",
     ])
 

@@ -55,6 +55,30 @@ def decode_window(raw: bytes) -> list[dict]:
     return [resolve(m) for m in doc["messages"]] if buffers else doc["messages"]
 
 
+def window_costs(raw: bytes) -> list[tuple[dict, int]]:
+    """Each message of one window with its share of the window's bytes on the wire: its own
+    binary buffers, plus the compressed msgpack part split in proportion to its encoded size."""
+    size = int.from_bytes(raw[0:8], "little")
+    csize = int.from_bytes(raw[8:16], "little")
+    doc = msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(raw[16:16 + csize], max_output_size=size))
+    lengths = doc.get("binaryBufferLengths", ())
+    messages = doc["messages"]
+    encoded = [len(msgspec.msgpack.encode(m)) for m in messages]
+    shared = len(raw) - sum(lengths)  # header, compressed part, alignment padding
+    total = sum(encoded) or 1
+
+    def binary(v) -> int:
+        if isinstance(v, dict):
+            if "__binary_index" in v and "dtype" in v:
+                return lengths[v["__binary_index"]]
+            return sum(binary(x) for x in v.values())
+        if isinstance(v, list):
+            return sum(binary(x) for x in v)
+        return 0
+
+    return [(m, binary(m) + shared * e // total) for m, e in zip(messages, encoded)]
+
+
 @dataclass
 class Gui:
     uuid: str
@@ -75,16 +99,19 @@ class TabState:
     notifications: list[tuple[str, str]] = field(default_factory=list)  # (title, body)
     modals: list[str] = field(default_factory=list)  # titles
     downloads: dict[str, bytes] = field(default_factory=dict)  # filename → content (last one)
+    bytes_by_kind: dict[str, int] = field(default_factory=dict)  # what the bytes carried (count_kinds)
     closed: bool = False
 
 
 class VirtualTab:
     """One connection on ``url``; run it on an asyncio loop with :meth:`run`."""
 
-    def __init__(self, url: str, decode_binary: bool = True):
+    def __init__(self, url: str, decode_binary: bool = True, count_kinds: bool = False):
+        # ``count_kinds``: also split the bytes received by what they carry (plot, scene, text…)
         self.url = url.replace("http://", "ws://").replace("https://", "wss://")
         self.state = TabState()
         self.decode_binary = decode_binary
+        self.count_kinds = count_kinds
         self._ws = None
         self._transfers: dict[str, dict] = {}
         self._lock = threading.Lock()
@@ -122,6 +149,10 @@ class VirtualTab:
         with self._lock:
             s.windows += 1
             s.bytes_in += len(raw)
+            if self.count_kinds:
+                for m, n in window_costs(raw):
+                    k = self._kind(m)
+                    s.bytes_by_kind[k] = s.bytes_by_kind.get(k, 0) + n
             moved = False
             for m in messages:
                 kind = m.get("type", "")
@@ -153,6 +184,23 @@ class VirtualTab:
                             del self._transfers[m["transfer_uuid"]]
             if moved:
                 s.frames.append(now)
+
+    def _kind(self, m: dict) -> str:
+        """What a message carries: plot data, a scene pose or node, text, other GUI, or its type."""
+        kind = m.get("type", "")
+        if kind == "GuiUpdateMessage":
+            g = self.state.gui.get(m.get("uuid"))
+            target = g.kind if g is not None else "?"
+            if target == "GuiUplotMessage":
+                return "plot data"
+            if target in ("GuiMarkdownMessage", "GuiHtmlMessage"):
+                return "text (markdown, html)"
+            return "gui update"
+        if kind in ("SetPositionMessage", "SetOrientationMessage"):
+            return "scene pose"
+        if kind == "SceneNodeUpdateMessage":
+            return "scene node update"
+        return kind
 
     def _first_plot(self, g: Gui) -> bool:
         for other in self.state.gui.values():
@@ -216,8 +264,8 @@ class TabPool:
     def call(self, coro, timeout: float = 30.0):
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
 
-    def open(self, url: str) -> VirtualTab:
-        tab = VirtualTab(url)
+    def open(self, url: str, count_kinds: bool = False) -> VirtualTab:
+        tab = VirtualTab(url, count_kinds=count_kinds)
 
         async def make():
             return asyncio.Event()

@@ -4,7 +4,8 @@ Two modes. ``shared``: one :class:`LabSession` on the server's GUI and scene —
 sees and controls the same arm. ``sandbox``: a session per browser tab, built on that client's
 GUI and scene when it connects and freed when it disconnects; past ``max_sessions`` a tab gets
 a "lab is full" message instead. One pump thread redraws every session from its loop's
-published status: the scene at 40 Hz, plots at 13 Hz, text at 5 Hz. It never touches the
+published status: the scene at 30 Hz, plots at 10 Hz, text at about 4 Hz (sandbox: 20, 10 and
+2.5 Hz), each session's frame grouped into one websocket window. It never touches the
 simulation — only snapshots and the run record.
 """
 
@@ -25,16 +26,18 @@ from ..plant import load_model
 from .loop import LabLoop, LoopGroup
 from .session import LabSession
 
-SCENE_HZ = 40.0  # aim above the 30 Hz promise: a busy machine delays some frames
-PLOT_EVERY = 3  # scene frames per plot update (13 Hz)
-TEXT_EVERY = 8  # scene frames per status/metrics text update (5 Hz)
+# Every frame and refresh is bytes on each tab's network (a classroom's Wi-Fi carries them all)
+# and CPU under the one GIL: the rates are what looks smooth, not more (armlab.harness.load).
+SCENE_HZ = 30.0  # the arm moves smoothly at 30 frames/s; a still arm sends none (MujocoScene)
+PLOT_EVERY = 3  # scene frames per plot refresh (10 Hz)
+TEXT_EVERY = 8  # scene frames per status/metrics text update (~4 Hz)
 # Sandbox mode: one Python process draws every tab's page under the GIL, so each page is
 # redrawn less often and its plots carry fewer points (measured with armlab.harness.load).
 SANDBOX_SCENE_HZ = 20.0
 SANDBOX_PLOT_EVERY = 2  # 10 Hz
-SANDBOX_TEXT_EVERY = 4  # 5 Hz
-SANDBOX_PLOT_POINTS = 500
-SANDBOX_TICK_S = 0.005  # the loop group's turn: every session's commands and steps each 5 ms
+SANDBOX_TEXT_EVERY = 8  # 2.5 Hz: metrics are recomputed from the run at each text update
+SANDBOX_PLOT_POINTS = 500  # a whole run's points (the live window has plots.LIVE_POINTS)
+SANDBOX_TICK_S = 0.010  # the loop group's turn: every session's commands and steps each 10 ms
 ENGINES = ("group", "threads")  # sandbox: all loops on one thread (measured cheaper), or one each
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 MODES = ("shared", "sandbox")
@@ -245,11 +248,14 @@ class LabApp:
                 if session.closed:
                     continue
                 try:
-                    session.draw_scene()
-                    if n % plot_every == 0:
-                        session.draw_plots()
-                    if n % text_every == 0:
-                        session.draw_text()
+                    # one window per session and pass: each message outside it wakes viser's
+                    # event loop on its own (measured: most of the pump's cost at 16 tabs)
+                    with session.target.atomic():
+                        session.draw_scene()
+                        if n % plot_every == 0:
+                            session.draw_plots()
+                        if n % text_every == 0:
+                            session.draw_text()
                 except Exception as exc:  # a drawing problem (or a tab just gone) must not stop the lab
                     if not session.closed:
                         print(f"armlab lab: redraw failed: {type(exc).__name__}: {exc}", file=sys.stderr)

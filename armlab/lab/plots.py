@@ -1,9 +1,16 @@
 """Streaming uPlot charts of the run: angle, muscle drive, tendon force, fiber length.
 
 Each chart is one viser uPlot whose ``data`` is reassigned from the run record (viser has no
-append; reassigning a 2000-point window costs well under a millisecond). x is simulated time.
-Kept runs (:mod:`armlab.lab.runs`) are drawn beneath in their own colours, named in the legend,
+append, so every refresh resends the whole window). x is simulated time. Kept runs
+(:mod:`armlab.lab.runs`) are drawn beneath in their own colours, named in the legend,
 interpolated onto the current x.
+
+What goes on the wire is kept small, since a classroom's Wi-Fi carries every tab's charts: the
+rolling live window is thinned to :data:`LIVE_POINTS` per series (fewer points than the chart
+has pixels) on a grid fixed in simulated time, so a point does not wander between refreshes;
+a curve that changes smoothly goes as float32 (viser would send float64), and a flat or
+stepwise one (a target, a controller signal at zero) as a list, which viser's zstd packs into
+a few bytes.
 """
 
 from __future__ import annotations
@@ -14,7 +21,9 @@ import numpy as np
 import viser
 import viser.uplot as up
 
-MAX_POINTS = 2000  # per series; longer windows are decimated
+MAX_POINTS = 2000  # per series of a whole run (sent once); longer runs are decimated
+LIVE_POINTS = 120  # per series of the rolling live window, resent at every refresh
+STEPWISE_CHANGES = 8  # a series changing value at most this often is sent as a (compressed) list
 FLEXOR, EXTENSOR, TARGET = "#d9480f", "#1c7ed6", "#2b2b2b"
 PID = "#ae3ec9"  # the gain-scheduled PID: its correction, and a strip while it acts
 FLAG_SCALE, FLAG_HEIGHT = "flag", 10.0  # a flag's 1 fills the bottom tenth of its chart
@@ -92,7 +101,7 @@ class LivePlots:
         self.handles: dict[str, viser.GuiUplotHandle] = {}
         self._runs_shown: tuple = ()  # (key, name, colour) of the kept runs the series carry
         for key, (title, curves) in CHARTS.items():
-            first = self._chart_data(curves, *initial) if initial is not None else None
+            first = self._chart_data(curves, initial[0], _thinned(*initial, max_points)) if initial is not None else None
             self.handles[key] = self._add(key, first or tuple(np.zeros(2) for _ in range(1 + len(curves))))
 
     def _add(self, key: str, data: tuple, runs=(), order: float | None = None) -> viser.GuiUplotHandle:
@@ -114,31 +123,27 @@ class LivePlots:
             self.handles[key] = self._add(key, data, runs, order=old.order)
         old.remove()
 
-    def show(self, columns: list[str], rows: np.ndarray, runs=()) -> None:
-        """Draw ``rows`` (record columns ``columns``), thinned to ``max_points``, over ``runs``
-        (the visible :class:`~armlab.lab.runs.KeptRun`)."""
+    def show(self, columns: list[str], rows: np.ndarray, runs=(), live: bool = False) -> None:
+        """Draw ``rows`` (record columns ``columns``) over ``runs`` (the visible
+        :class:`~armlab.lab.runs.KeptRun`), thinned to ``max_points`` — to :data:`LIVE_POINTS`
+        when ``live`` (the rolling window, redrawn many times a second)."""
         if not len(rows):
             return
         shown = tuple((r.key, r.name, r.colour) for r in runs)
+        rows = _thinned(columns, rows, min(self.max_points, LIVE_POINTS) if live else self.max_points)
         for key, (_, curves) in CHARTS.items():
             data = self._chart_data(curves, columns, rows, runs)
             if shown != self._runs_shown:
                 self._rebuild(key, data, runs)
             else:
-                self.handles[key].data = data
+                send_data(self.handles[key], data)
         self._runs_shown = shown
 
     def _chart_data(self, curves, columns: list[str], rows: np.ndarray, runs=()) -> tuple | None:
-        """One chart's arrays: x, kept runs, live curves. A run of one row (just reset) is drawn
-        as a point held for 10 ms, so the axes show where the run starts, not an empty 0–100."""
+        """One chart's arrays from ``rows`` (already :func:`_thinned`): x, kept runs, live curves."""
         if not len(rows):
             return None
         col = {c: i for i, c in enumerate(columns)}
-        if len(rows) == 1:
-            rows = np.repeat(rows, 2, axis=0)
-            rows[1, col["time"]] += 0.01
-        stride = max(1, -(-len(rows) // self.max_points))
-        rows = rows[::stride]
         x = rows[:, col["time"]]
         live = {c: self._live(c, rows, col, x) for c in curves}
         data = [x] + [self._kept(r, c, x, live[c]) for r in runs for c in curves if c.compare]
@@ -170,3 +175,46 @@ class LivePlots:
         if not np.isfinite(y).any():
             y[0] = live[0]  # one point, not a line: keeps uPlot's y axis, shows nothing false
         return y
+
+
+def _thinned(columns: list[str], rows: np.ndarray, points: int) -> np.ndarray:
+    """The rows the charts show: :func:`thin` to ``points``; a run of one row (just reset) as
+    a point held for 10 ms, so the axes show where the run starts, not an empty 0–100."""
+    t = columns.index("time")
+    if len(rows) == 1:
+        rows = np.repeat(rows, 2, axis=0)
+        rows[1, t] += 0.01
+    return thin(rows, t, points)
+
+
+def thin(rows: np.ndarray, time_col: int, points: int) -> np.ndarray:
+    """At most about ``points`` rows: every k-th row of the record's fixed time grid (so a kept
+    row stays kept as the window scrolls on) and always the newest row (the plot reaches now)."""
+    if len(rows) <= points:
+        return rows
+    stride = -(-len(rows) // points)
+    t = rows[:, time_col]
+    dt = float(t[1] - t[0])  # the record's row spacing (10 ms); only a trial's last row is off it
+    if not dt > 0:
+        return np.concatenate([rows[:-1:stride], rows[-1:]])
+    keep = np.rint(t * (1.0 / dt)).astype(np.int64) % stride == 0
+    keep[-1] = True
+    return rows[keep]
+
+
+def wire_array(y: np.ndarray):
+    """What one series costs least as on the wire: a list when it is flat or stepwise (viser
+    compresses its message part, not its binary buffers), else float32 (half of float64)."""
+    y = np.asarray(y)
+    if len(y) < 2 or np.count_nonzero(y[1:] != y[:-1]) <= STEPWISE_CHANGES:
+        return y.astype(float).tolist()
+    return y.astype(np.float32)
+
+
+def send_data(handle: viser.GuiUplotHandle, data: tuple) -> None:
+    """Assign a chart's data in its wire form. viser's ``handle.data = ...`` casts every array to
+    float64 (twice the bytes, and a list becomes binary); its client reads float32 and lists
+    alike, so the props are set and the update queued as viser's own setter does, uncast."""
+    wired = tuple(wire_array(d) for d in data)
+    handle._impl.props.data = wired
+    handle._queue_update("data", wired)

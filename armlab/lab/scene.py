@@ -24,8 +24,11 @@ GHOST_RGB = (90, 170, 255)
 UNKNOWN_PAYLOAD_RGB = (190, 40, 160)  # a payload EPC is not told about: magenta, never the ghost's blue
 SKELETON_OPACITY = 0.45  # see-through bones: the tendons run inside the upper arm's capsule
 DIAL_STEP_DEG = 30  # angle labels around the joint every this many degrees
-TENDON_POINTS = 40  # every tendon drawn as this many points, so the line node keeps its size
+TENDON_POINTS = 16  # every tendon drawn as this many points, so the line node keeps its size
+# (the elbow's paths: 2 ends, 2 tangent points and an arc of ARC_POINTS; a longer path is
+# resampled by length, a shorter one padded: each point costs every frame on the wire)
 ARC_POINTS = 12  # points on each arc around a wrapping geom
+STILL_RAD = 3e-4  # a joint moving less than this (0.017°, 0.1 mm at the hand) since the last frame is not redrawn
 
 
 def activation_rgb(a: float) -> tuple[int, int, int]:
@@ -100,6 +103,9 @@ class MujocoScene:
         }
         self.target_label = server.scene.add_label(f"{root}/target_label", "target", font_screen_scale=0.9)
         self._payload_visible: tuple[bool, bool] | None = None  # (shown, unknown to EPC)
+        self._drawn_angle: float | None = None  # the joint angle the arm was last posed at
+        self._tendon_rgb: dict[int, tuple] = {}  # the colour each tendon was last sent in
+        self._label_at: dict[int, tuple] = {}  # where each tendon's label was last placed
         self._posed_static = False
         self._ghost_at: float | None = None  # the target angle the ghost is posed at
         self._reach_geoms = [g for g in self.geoms if int(model.geom_bodyid[g]) in self.ghosts]
@@ -259,20 +265,33 @@ class MujocoScene:
 
     # --- per frame -----------------------------------------------------------------------------
     def update(self, angle_rad: float, target_rad: float, activations: tuple[float, ...],
-               payload_visible: bool, payload_unknown: bool = False) -> None:
+               payload_visible: bool, payload_unknown: bool = False) -> bool:
         """Pose the arm at ``angle_rad``, the ghost at ``target_rad``, tint tendons by activation;
-        the payload shows when it has mass, magenta when (part of) it is the model error."""
+        the payload shows when it has mass, magenta when (part of) it is the model error.
+
+        Only what changed is sent: a joint that moved less than :data:`STILL_RAD`, a tendon
+        colour or a label that is the same, a ghost whose target did not move, cost nothing on
+        the wire. Returns whether the arm itself was redrawn (a scene frame)."""
         m, d, g = self.model, self.data, self.ghost_data
-        d.qpos[self.index.qpos] = angle_rad
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_tendon(m, d)
+        moved = self._drawn_angle is None or abs(angle_rad - self._drawn_angle) >= STILL_RAD
+        tints = {t: activation_rgb(activations[self.index.tendons.index(t)] if t in self.index.tendons else 0.0)
+                 for t in self.tendons}
+        retint = tints != self._tendon_rgb
+        payload = (payload_visible, payload_unknown) != self._payload_visible
+        if not (moved or retint or payload or target_rad != self._ghost_at):
+            return False
         with self.server.atomic():
-            # Bodies that cannot move are posed once; the rest every frame.
-            for b in (self.moving if self._posed_static else self.bodies):
-                h = self.bodies[b]
-                h.position, h.wxyz = d.xpos[b], d.xquat[b]
-            self._posed_static = True
+            if moved:
+                self._drawn_angle = angle_rad
+                d.qpos[self.index.qpos] = angle_rad
+                mujoco.mj_kinematics(m, d)
+                mujoco.mj_comPos(m, d)
+                mujoco.mj_tendon(m, d)
+                # Bodies that cannot move are posed once; the rest when the joint moves.
+                for b in (self.moving if self._posed_static else self.bodies):
+                    h = self.bodies[b]
+                    h.position, h.wxyz = d.xpos[b], d.xquat[b]
+                self._posed_static = True
             if target_rad != self._ghost_at:  # the ghost moves only with the target
                 self._ghost_at = target_rad
                 g.qpos[self.index.qpos] = target_rad
@@ -284,12 +303,17 @@ class MujocoScene:
                     self.target_label.position = anchor + 1.05 * (self._tip(g) - anchor)
                     self.target_label.text = f"target {math.degrees(target_rad):.1f}°"
             for t, h in self.tendons.items():
-                pts = self._tendon_path(t)
-                h.points = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
-                self.tendon_labels[t].position = pts[0]  # the origin end: it names the muscle
-                a = activations[self.index.tendons.index(t)] if t in self.index.tendons else 0.0
-                h.colors = np.broadcast_to(np.array(activation_rgb(a), np.uint8), h.points.shape).copy()
-            if (payload_visible, payload_unknown) != self._payload_visible:
+                if moved:
+                    pts = self._tendon_path(t)
+                    h.points = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
+                    origin = tuple(float(v) for v in pts[0])  # the origin end: it names the muscle
+                    if origin != self._label_at.get(t):
+                        self._label_at[t] = origin
+                        self.tendon_labels[t].position = origin
+                if tints[t] != self._tendon_rgb.get(t):
+                    h.colors = np.broadcast_to(np.array(tints[t], np.uint8), (TENDON_POINTS - 1, 2, 3)).copy()
+            self._tendon_rgb = tints
+            if payload:
                 self._payload_visible = (payload_visible, payload_unknown)
                 for geom, handles in self.geoms.items():
                     if int(m.geom_bodyid[geom]) in self.payload_bodies:
@@ -299,6 +323,7 @@ class MujocoScene:
                             if hasattr(h, "color"):
                                 h.color = UNKNOWN_PAYLOAD_RGB if payload_unknown else _rgb(rgba)
         self.server.flush()
+        return moved
 
     def _tendon_path(self, t: int) -> np.ndarray:
         """The tendon's wrap path with arcs around wrapping geoms, as TENDON_POINTS points."""
@@ -322,25 +347,24 @@ class MujocoScene:
         d = self.data
         c, R = d.geom_xpos[geom], d.geom_xmat[geom].reshape(3, 3)
         a, b = R.T @ (p0 - c), R.T @ (p1 - c)
-        cylinder = self.model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER
-        if cylinder:  # angle around the axis, height along it
+        s = _ARC_S
+        if self.model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER:  # angle around the axis, height along it
             ra, rb = np.hypot(a[0], a[1]), np.hypot(b[0], b[1])
             ta, tb = math.atan2(a[1], a[0]), math.atan2(b[1], b[0])
             dt = (tb - ta + math.pi) % (2 * math.pi) - math.pi  # the short way round
-            out = []
-            for s in np.linspace(0, 1, ARC_POINTS + 2)[1:-1]:
-                th, r = ta + s * dt, ra + s * (rb - ra)
-                out.append(c + R @ np.array([r * math.cos(th), r * math.sin(th), a[2] + s * (b[2] - a[2])]))
-            return out
-        na, nb = np.linalg.norm(a), np.linalg.norm(b)
-        omega = math.acos(float(np.clip(np.dot(a, b) / (na * nb + 1e-12), -1, 1)))
-        if omega < 1e-6:
-            return []
-        out = []
-        for s in np.linspace(0, 1, ARC_POINTS + 2)[1:-1]:
-            v = (math.sin((1 - s) * omega) * a / na + math.sin(s * omega) * b / nb) / math.sin(omega)
-            out.append(c + R @ (v * (na + s * (nb - na))))
-        return out
+            th, r = ta + s * dt, ra + s * (rb - ra)
+            local = np.concatenate([r * np.cos(th), r * np.sin(th), a[2] + s * (b[2] - a[2])], axis=1)
+        else:
+            na, nb = np.linalg.norm(a), np.linalg.norm(b)
+            omega = math.acos(float(np.clip(np.dot(a, b) / (na * nb + 1e-12), -1, 1)))
+            if omega < 1e-6:
+                return []
+            v = (np.sin((1 - s) * omega) * (a / na) + np.sin(s * omega) * (b / nb)) / math.sin(omega)
+            local = v * (na + s * (nb - na))
+        return list(c + local @ R.T)
+
+
+_ARC_S = np.linspace(0, 1, ARC_POINTS + 2)[1:-1, None]  # (ARC_POINTS, 1): where along an arc
 
 
 def _nice(x: float) -> float:

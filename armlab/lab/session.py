@@ -125,9 +125,9 @@ class LabSession:
             return
         self._last_version = s.version
         payload = plant_values(s.values)["payload_kg"]  # what the simulated hand carries
-        self.scene.update(s.snapshot.angle, math.radians(s.target_deg), s.snapshot.activation, payload > 0,
-                          payload_unknown=s.values.get("model_error.payload_kg", 0.0) > 0)
-        self.frames += 1
+        if self.scene.update(s.snapshot.angle, math.radians(s.target_deg), s.snapshot.activation, payload > 0,
+                             payload_unknown=s.values.get("model_error.payload_kg", 0.0) > 0):
+            self.frames += 1  # the arm moved (a still arm sends nothing)
 
     def draw_plots(self) -> None:
         s = self.loop.status()
@@ -137,7 +137,7 @@ class LabSession:
         self._plotted = key
         last = None if s.whole_run or s.trial_running else self._live_rows
         columns, rows = self.loop.record.table(last)
-        self.plots.show(columns, rows, [r for r in self.runs.runs() if r.visible])
+        self.plots.show(columns, rows, [r for r in self.runs.runs() if r.visible], live=last is not None)
         self.plot_updates += 1
 
     def draw_text(self) -> None:
