@@ -14,6 +14,7 @@ import math
 import mujoco
 import numpy as np
 import viser
+from viser import _messages as viser_messages
 
 from ..plant import PlantIndex
 
@@ -53,6 +54,31 @@ def _capsule_mesh(radius: float, half_length: float, n_lat: int = 16, n_lon: int
             a, b = r * n_lon + j, r * n_lon + (j + 1) % n_lon
             faces += [(a, a + n_lon, b), (b, a + n_lon, b + n_lon)]
     return verts.astype(np.float32), np.asarray(faces, dtype=np.uint32)
+
+
+def _set_pose(h, position: np.ndarray, wxyz: np.ndarray) -> None:
+    """``h.position, h.wxyz = position, wxyz`` for a node known to have moved, as viser's own
+    setters queue it but without their cast and closeness test (measured: 30 µs a setter, most
+    of a frame's cost when forty tabs are drawn under one GIL)."""
+    impl = getattr(h, "_impl", None)
+    if impl is None or not hasattr(impl.api, "_queue_scene_message"):  # another viser: the public way
+        h.position, h.wxyz = position, wxyz
+        return
+    impl.position[:] = position
+    impl.wxyz[:] = wxyz
+    impl.api._queue_scene_message(viser_messages.SetPositionMessage(impl.name, tuple(map(float, position))))
+    impl.api._queue_scene_message(viser_messages.SetOrientationMessage(impl.name, tuple(map(float, wxyz))))
+
+
+def _set_points(h, points: np.ndarray) -> None:
+    """``h.points = points`` (float32, a fresh array) as viser's setter queues it, without its
+    cast, comparison and two copies."""
+    impl = getattr(h, "_impl", None)
+    if impl is None or not hasattr(h, "_queue_update"):
+        h.points = points
+        return
+    impl.props.points = points
+    h._queue_update("points", points)
 
 
 def _rgb(rgba: np.ndarray) -> tuple[int, int, int]:
@@ -289,8 +315,7 @@ class MujocoScene:
                 mujoco.mj_tendon(m, d)
                 # Bodies that cannot move are posed once; the rest when the joint moves.
                 for b in (self.moving if self._posed_static else self.bodies):
-                    h = self.bodies[b]
-                    h.position, h.wxyz = d.xpos[b], d.xquat[b]
+                    _set_pose(self.bodies[b], d.xpos[b], d.xquat[b])
                 self._posed_static = True
             if target_rad != self._ghost_at:  # the ghost moves only with the target
                 self._ghost_at = target_rad
@@ -305,7 +330,7 @@ class MujocoScene:
             for t, h in self.tendons.items():
                 if moved:
                     pts = self._tendon_path(t)
-                    h.points = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
+                    _set_points(h, np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32))
                     origin = tuple(float(v) for v in pts[0])  # the origin end: it names the muscle
                     if origin != self._label_at.get(t):
                         self._label_at[t] = origin
