@@ -50,6 +50,13 @@ def thread_cpu_s() -> dict[str, float]:
     return out
 
 
+def moving_rate(times: list[float], gap_s: float = 0.25) -> float:
+    """Frames per second while the arm moves: a still arm sends no frames, so the pauses (gaps
+    longer than ``gap_s``) are left out of the time."""
+    steps = [b - a for a, b in zip(times, times[1:]) if b - a <= gap_s]
+    return len(steps) / sum(steps) if steps and sum(steps) > 0 else 0.0
+
+
 # --- the child process: tabs ------------------------------------------------------------------------
 def _tabs_main(url: str, n: int) -> int:
     """Open ``n`` tabs; on stdin 'mark' start counting, on 'report' print rates and exit."""
@@ -69,6 +76,7 @@ def _tabs_main(url: str, n: int) -> int:
             w0, c0, counts, kinds0 = marks
             wall, cpu = time.perf_counter() - w0, time.process_time() - c0
             per = [{"frames_per_s": round((len(t.state.frames) - f) / wall, 1),
+                    "moving_frames_per_s": round(moving_rate(t.state.frames[f:]), 1),
                     "plots_per_s": round((len(t.state.plots) - p) / wall, 1),
                     "kbytes_per_s": round((t.state.bytes_in - b) / wall / 1024, 1),
                     "full": bool(t.state.modals)}
@@ -156,6 +164,7 @@ def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
         "server_frames_per_s_per_session": spread(f for f, _ in sent.values()),
         "server_plot_refreshes_per_s_per_session": spread(p for _, p in sent.values()),
         "tab_frames_per_s": spread(t["frames_per_s"] for t in served),
+        "tab_frames_per_s_while_moving": spread(t["moving_frames_per_s"] for t in served),
         "tab_plots_per_s": spread(t["plots_per_s"] for t in served),
         "tab_kbytes_per_s": spread(t["kbytes_per_s"] for t in served),
         "tab_kbytes_per_s_by_kind": tabs.get("kinds", {}),  # the first tab's, split by what they carry
@@ -189,6 +198,7 @@ def format_load(r: dict) -> str:
         f"    each session               {' '.join(f'{v:.3f}' for v in r['realtime_factor_per_session'])}",
         f"  simulated time dropped       {r['dropped_sim_s_total']:g} s in all",
         f"  scene frames/s at each tab   {s(r['tab_frames_per_s'])}",
+        f"    while the arm moves        {s(r['tab_frames_per_s_while_moving'])}",
         f"  plot refreshes/s at each tab {s(r['tab_plots_per_s'])}",
         f"  data received per tab        {s(r['tab_kbytes_per_s'], ' KB/s')}",
         f"    of which (first tab)       {', '.join(f'{k} {v:g}' for k, v in r['tab_kbytes_per_s_by_kind'].items())} KB/s",
