@@ -313,9 +313,12 @@ class MujocoScene:
                 mujoco.mj_kinematics(m, d)
                 mujoco.mj_comPos(m, d)
                 mujoco.mj_tendon(m, d)
-                # Bodies that cannot move are posed once; the rest when the joint moves.
+                # Bodies that cannot move are posed once; the rest when the joint moves, a
+                # hidden payload not at all (posed when it shows).
+                hidden = self.payload_bodies if self._payload_visible and not self._payload_visible[0] else ()
                 for b in (self.moving if self._posed_static else self.bodies):
-                    _set_pose(self.bodies[b], d.xpos[b], d.xquat[b])
+                    if b not in hidden:
+                        _set_pose(self.bodies[b], d.xpos[b], d.xquat[b])
                 self._posed_static = True
             if target_rad != self._ghost_at:  # the ghost moves only with the target
                 self._ghost_at = target_rad
@@ -340,6 +343,9 @@ class MujocoScene:
             self._tendon_rgb = tints
             if payload:
                 self._payload_visible = (payload_visible, payload_unknown)
+                if payload_visible:  # it was not posed while hidden
+                    for b in self.payload_bodies & set(self.bodies):
+                        _set_pose(self.bodies[b], d.xpos[b], d.xquat[b])
                 for geom, handles in self.geoms.items():
                     if int(m.geom_bodyid[geom]) in self.payload_bodies:
                         rgba = m.mat_rgba[m.geom_matid[geom]] if m.geom_matid[geom] >= 0 else m.geom_rgba[geom]
