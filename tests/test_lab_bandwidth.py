@@ -1,7 +1,7 @@
 """What a tab receives: few bytes, nothing redundant (bandwidth for a classroom's Wi-Fi).
 
 Properties only, no timing: live plots go as float32 with fewer points than a chart has pixels,
-thinned on a grid fixed in simulated time; flat series as lists viser compresses; a paused arm
+thinned on a grid fixed in simulated time, whole-number series as bytes; a paused arm
 sends no plot or scene data; an unmoved arm, an unchanged tendon colour or label is not resent.
 The rates themselves are measured by ``armlab bench --clients N`` (bytes per tab by kind).
 """
@@ -17,7 +17,7 @@ import viser
 
 from armlab.harness.wsclient import TabPool
 from armlab.lab.app import LabApp
-from armlab.lab.plots import LIVE_POINTS, STEPWISE_CHANGES, thin, wire_array
+from armlab.lab.plots import LIVE_POINTS, thin, wire_array
 from armlab.lab.scene import STILL_RAD, MujocoScene
 from armlab.plant import load_model
 from waiting import until as _until
@@ -47,14 +47,15 @@ def test_thinning_keeps_a_fixed_time_grid_and_the_newest_row():
     assert len(thin(rows[:50], 0, 120)) == 50  # short windows are not thinned
 
 
-def test_smooth_series_go_as_float32_and_flat_or_stepwise_ones_as_lists():
+def test_series_go_as_float32_or_as_small_whole_numbers():
     smooth = np.sin(np.linspace(0, 3, 200))
-    assert isinstance(wire_array(smooth), np.ndarray) and wire_array(smooth).dtype == np.float32
-    steps = np.repeat([75.0, 30.0, 75.0], 70)  # a target program
-    assert wire_array(steps) == steps.tolist()
-    assert wire_array(np.zeros(200)) == [0.0] * 200
-    many_steps = np.repeat(np.arange(STEPWISE_CHANGES + 2, dtype=float), 10)
-    assert isinstance(wire_array(many_steps), np.ndarray)
+    assert wire_array(smooth).dtype == np.float32
+    assert np.allclose(wire_array(smooth), smooth, rtol=1e-6, atol=1e-7)
+    flag = np.repeat([0.0, 1.0, 0.0], 70)  # the PID strip, a signal at zero
+    assert wire_array(flag).dtype == np.uint8 and (wire_array(flag) == flag).all()
+    assert wire_array(np.array([-40.0, 300.0])).dtype == np.int16
+    assert wire_array(np.array([75.0, 30.5])).dtype == np.float32
+    assert wire_array(np.array([1.0, np.nan])).dtype == np.float32  # a gap stays a gap
 
 
 def test_live_plots_arrive_as_float32_with_fewer_points_than_pixels(pool):
@@ -69,12 +70,12 @@ def test_live_plots_arrive_as_float32_with_fewer_points_than_pixels(pool):
         assert _until(lambda: len(chart.data[0]) > LIVE_POINTS // 2)
         sent = chart.data
         assert len(sent[0]) <= LIVE_POINTS + 1
-        assert all(isinstance(d, list) or d.dtype == np.float32 for d in sent)
+        assert all(d.dtype in (np.float32, np.uint8, np.int16) for d in sent) and sent[0].dtype == np.float32
         # on the wire: the x array takes 4 bytes a point
         g = next(g for g in tab.state.gui.values() if g.props.get("title") == chart.title)
         assert _until(lambda: isinstance(g.props["data"][0], (bytes, bytearray))
                       and len(g.props["data"][0]) == 4 * len(chart.data[0]))
-        assert isinstance(session.plots.handles["drive"].data[-1], list)  # EPC's PID term: zeros, a list
+        assert session.plots.handles["drive"].data[-1].dtype == np.uint8  # EPC's PID term: zeros, a byte each
     finally:
         app.stop()
 

@@ -8,9 +8,8 @@ interpolated onto the current x.
 What goes on the wire is kept small, since a classroom's Wi-Fi carries every tab's charts: the
 rolling live window is thinned to :data:`LIVE_POINTS` per series (fewer points than the chart
 has pixels) on a grid fixed in simulated time, so a point does not wander between refreshes;
-a curve that changes smoothly goes as float32 (viser would send float64), and a flat or
-stepwise one (a target, a controller signal at zero) as a list, which viser's zstd packs into
-a few bytes.
+a curve goes as float32 (viser would send float64), one of whole numbers (a flag, a signal at
+zero) as one or two bytes a point.
 """
 
 from __future__ import annotations
@@ -23,7 +22,6 @@ import viser.uplot as up
 
 MAX_POINTS = 2000  # per series of a whole run (sent once); longer runs are decimated
 LIVE_POINTS = 120  # per series of the rolling live window, resent at every refresh
-STEPWISE_CHANGES = 8  # a series changing value at most this often is sent as a (compressed) list
 FLEXOR, EXTENSOR, TARGET = "#d9480f", "#1c7ed6", "#2b2b2b"
 PID = "#ae3ec9"  # the gain-scheduled PID: its correction, and a strip while it acts
 FLAG_SCALE, FLAG_HEIGHT = "flag", 10.0  # a flag's 1 fills the bottom tenth of its chart
@@ -202,19 +200,26 @@ def thin(rows: np.ndarray, time_col: int, points: int) -> np.ndarray:
     return rows[keep]
 
 
-def wire_array(y: np.ndarray):
-    """What one series costs least as on the wire: a list when it is flat or stepwise (viser
-    compresses its message part, not its binary buffers), else float32 (half of float64)."""
-    y = np.asarray(y)
-    if len(y) < 2 or np.count_nonzero(y[1:] != y[:-1]) <= STEPWISE_CHANGES:
-        return y.astype(float).tolist()
+def wire_array(y: np.ndarray) -> np.ndarray:
+    """One series in the fewest bytes that hold it exactly enough: whole numbers (a 0/1 flag,
+    a signal at zero, a whole-degree target) as uint8 or int16, the rest float32 (half of
+    float64; 7 digits, far below a pixel). Binary, not a list: viser walks a list in Python
+    element by element (measured: more CPU than the bytes saved are worth)."""
+    y = np.asarray(y, dtype=float)
+    if len(y) and np.isfinite(y).all() and (np.rint(y) == y).all():
+        lo, hi = y.min(), y.max()
+        if lo >= 0 and hi <= 255:
+            return y.astype(np.uint8)
+        if lo >= -32768 and hi <= 32767:
+            return y.astype(np.int16)
     return y.astype(np.float32)
 
 
 def send_data(handle: viser.GuiUplotHandle, data: tuple) -> None:
     """Assign a chart's data in its wire form. viser's ``handle.data = ...`` casts every array to
-    float64 (twice the bytes, and a list becomes binary); its client reads float32 and lists
-    alike, so the props are set and the update queued as viser's own setter does, uncast."""
+    float64 (twice the bytes, or eight times); its client makes any typed array of the dtype
+    sent, which uPlot reads alike, so the props are set and the update queued as viser's own
+    setter does, uncast."""
     wired = tuple(wire_array(d) for d in data)
     handle._impl.props.data = wired
     handle._queue_update("data", wired)
