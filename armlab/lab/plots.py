@@ -21,7 +21,7 @@ import viser
 import viser.uplot as up
 
 MAX_POINTS = 2000  # per series of a whole run (sent once); longer runs are decimated
-LIVE_POINTS = 120  # per series of the rolling live window, resent at every refresh
+LIVE_POINTS = 100  # per series of the rolling live window (10 s: a point per 100 ms), resent at every refresh
 FLEXOR, EXTENSOR, TARGET = "#d9480f", "#1c7ed6", "#2b2b2b"
 PID = "#ae3ec9"  # the gain-scheduled PID: its correction, and a strip while it acts
 FLAG_SCALE, FLAG_HEIGHT = "flag", 10.0  # a flag's 1 fills the bottom tenth of its chart
