@@ -221,5 +221,9 @@ def send_data(handle: viser.GuiUplotHandle, data: tuple) -> None:
     sent, which uPlot reads alike, so the props are set and the update queued as viser's own
     setter does, uncast."""
     wired = tuple(wire_array(d) for d in data)
-    handle._impl.props.data = wired
+    impl = getattr(handle, "_impl", None)
+    if impl is None or not hasattr(handle, "_queue_update"):  # another viser: the public (float64) way
+        handle.data = wired
+        return
+    impl.props.data = wired
     handle._queue_update("data", wired)
