@@ -36,6 +36,12 @@ def _browser_client(url: str):
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         page = browser.new_page(viewport={"width": 1600, "height": 950})
+        page.armlab_bytes_in = 0  # websocket bytes the page received (counted as they arrive)
+
+        def count(frame) -> None:
+            page.armlab_bytes_in += len(frame if isinstance(frame, (bytes, bytearray)) else frame.encode())
+
+        page.on("websocket", lambda ws: ws.on("framereceived", count))
         page.goto(url)
         try:
             yield page, "headless Chromium (software WebGL)"
@@ -43,16 +49,25 @@ def _browser_client(url: str):
             browser.close()
 
 
-def _measure(app, seconds: float) -> dict:
-    """Play for ``seconds`` of wall time; what the loop and the pump did meanwhile."""
+def _measure(app, seconds: float, page=None) -> dict:
+    """Play for ``seconds`` of wall time; what the loop and the pump did meanwhile (and the
+    bytes the browser ``page`` received: Playwright counts them only while it is waited on)."""
     loop = app.loop
+    if page is not None:
+        page.wait_for_timeout(1)  # count what arrived before the start
     st0, f0, p0 = loop.status(), app.frames, app.plot_updates
+    b0 = getattr(page, "armlab_bytes_in", 0)
     w0, c0 = time.perf_counter(), time.process_time()
-    time.sleep(seconds)
+    if page is not None:
+        page.wait_for_timeout(1000 * seconds)
+    else:
+        time.sleep(seconds)
     w1, c1 = time.perf_counter(), time.process_time()
     st1 = loop.status()
     wall = w1 - w0
+    tab_kb = (page.armlab_bytes_in - b0) / wall / 1024 if page is not None else None
     return {
+        "tab_kbytes_per_s": round(tab_kb, 1) if tab_kb is not None else None,
         "sim_per_wall": paced_speed(st0, st1, wall),
         "raw_sim_per_wall": (st1.snapshot.time - st0.snapshot.time) / wall,
         "dropped_s": st1.dropped_s - st0.dropped_s,
@@ -94,7 +109,7 @@ def lab_bench(seconds: float = 3.0, speeds: tuple[float, ...] = (1.0, 2.0, 5.0, 
                 loop.set_speed(speed)
                 loop.flush()
                 time.sleep(0.3)  # let the pace settle after the change
-                m = _measure(app, seconds)
+                m = _measure(app, seconds, page)
                 m["achieved_speed"] = m.pop("sim_per_wall")
                 m["keeps_pace"] = m["achieved_speed"] >= KEEPS_PACE * speed
                 per_speed[speed] = m
@@ -121,6 +136,7 @@ def lab_bench(seconds: float = 3.0, speeds: tuple[float, ...] = (1.0, 2.0, 5.0, 
         "highest_speed_keeping_pace": max(kept) if kept else None,
         "scene_frames_per_s": round(at1["frames_per_s"], 1),
         "plot_updates_per_s": round(at1["plot_updates_per_s"], 1),
+        "browser_kbytes_per_s_x1": at1["tab_kbytes_per_s"],  # websocket bytes the Chromium tab received
         "server_cpu_share_x1": round(at1["cpu_share"], 3),
         "browser_render_fps": round(browser_fps, 1) if browser_fps else None,
         "full_speed_trial_x": round(capacity, 1),
@@ -154,6 +170,8 @@ def format_lab_bench(r: dict) -> str:
         f"  Run trial (unpaced)          x{r['full_speed_trial_x']} real time",
         f"  scene frames/s               {r['scene_frames_per_s']}",
         f"  plot updates/s               {r['plot_updates_per_s']}",
+        *([f"  data received by the browser {r['browser_kbytes_per_s_x1']} KB/s at x1 (websocket bytes)"]
+          if r.get("browser_kbytes_per_s_x1") is not None else []),
         f"  server CPU share at x1       {100 * r['server_cpu_share_x1']:.1f} % of one core",
         f"  parameter change -> loop     median {r['param_latency_ms_median']} ms, "
         f"95 % {r['param_latency_ms_p95']} ms, max {r['param_latency_ms_max']} ms",
