@@ -7,8 +7,11 @@ The server runs in this process; the tabs (:mod:`armlab.harness.wsclient`, viser
 without rendering) run in a child process, so the CPU figures are the server's alone. Every
 session plays EPC on a step program (the arm keeps moving). Reported: per session the achieved
 real-time factor (simulated s per wall s, a backlog still to be simulated counted in); per tab
-scene frames/s and plot refreshes/s as received; server CPU (share of one core; 2.0 = both cores
-of this machine) and resident memory.
+scene frames/s (also while the arm moves: a still arm sends none), plot refreshes/s and the
+websocket bytes received (the first tab's split by what they carry: plot data, scene, text);
+server CPU (share of one core; 2.0 = both cores of this machine) in all, by thread, and per
+simulated second of one session (comparable on a busy machine), the load average, and
+resident memory.
 """
 
 from __future__ import annotations
