@@ -245,6 +245,8 @@ class LabApp:
         n = 0
         while not self._stop.is_set():
             for session in self.sessions().values():
+                if self._stop.is_set():  # a pass over many tabs on a busy machine: stop() waits for no more
+                    break
                 if session.closed:
                     continue
                 try:
