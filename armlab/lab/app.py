@@ -1,7 +1,8 @@
 """The lab server: a viser page showing the arm (centre), plots (left) and controls (right).
 
-Two modes. ``shared``: one :class:`LabSession` on the server's GUI and scene — every browser
-sees and controls the same arm. ``sandbox``: a session per browser tab, built on that client's
+Three modes. ``shared``: one :class:`LabSession` on the server's GUI and scene — every browser
+sees and controls the same arm. ``present``: the same one arm, steered only from the page opened
+with the presenter's link (:mod:`armlab.lab.roles`) until the presenter hands over. ``sandbox``: a session per browser tab, built on that client's
 GUI and scene when it connects and freed when it disconnects; past ``max_sessions`` a tab gets
 a "lab is full" message instead. One pump thread redraws every session from its loop's
 published status: the scene at 40 Hz, plots at 13 Hz, text at 5 Hz. It never touches the
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import gc
+import secrets
 import sys
 import threading
 import time
@@ -23,6 +25,7 @@ import viser
 
 from ..plant import load_model
 from .loop import LabLoop, LoopGroup
+from .roles import Room
 from .session import LabSession
 
 SCENE_HZ = 40.0  # aim above the 30 Hz promise: a busy machine delays some frames
@@ -37,7 +40,8 @@ SANDBOX_PLOT_POINTS = 500
 SANDBOX_TICK_S = 0.005  # the loop group's turn: every session's commands and steps each 5 ms
 ENGINES = ("group", "threads")  # sandbox: all loops on one thread (measured cheaper), or one each
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
-MODES = ("shared", "sandbox")
+MODES = ("shared", "sandbox", "present")
+ONE_ARM = ("shared", "present")  # modes with one session on the server's GUI and scene
 # A tab that closes while the pump draws its page: the last messages go nowhere, as intended.
 warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection")
 # viser reports (its banner box, "Server stopped") on rich's global console, stdout by default;
@@ -107,7 +111,10 @@ class LabApp:
         self.shared: LabSession | None = None
         self.engine = engine
         self.group = LoopGroup(SANDBOX_TICK_S) if mode == "sandbox" and engine == "group" else None
-        loop = LabLoop(values, controller, model_path) if mode == "shared" else None
+        loop = LabLoop(values, controller, model_path) if mode in ONE_ARM else None
+        # present mode: the presenter's link carries this; no page is ever sent it
+        self.token = secrets.token_urlsafe(16) if mode == "present" else None
+        self.room: Room | None = None
         self.server = viser.ViserServer(host=host, port=port, label="armlab", verbose=False)
         try:
             self.server.gui.configure_theme(control_width="large", show_share_button=False,
@@ -115,10 +122,14 @@ class LabApp:
             self.server.gui.main_panel.dock_right()
             self.server.gui.main_panel.set_width(400)  # the tab strip fits on one line
             self.model, self.index = load_model(model_path)  # the scenes' own copy: kinematics only
-            if mode == "shared":
-                self.shared = LabSession(self.server, loop, self.model, self.index, STATIC_DIR)
+            if mode in ONE_ARM:
+                self.room = Room(self.server, mode, self.token)
+                self.shared = LabSession(self.server, loop, self.model, self.index, STATIC_DIR,
+                                         room=self.room, defaults=(values, controller))
+                self.room.order = self.shared.controls.status_md.order - 0.5  # just above the status line
                 self._sessions[-1] = self.shared
                 self.server.on_client_connect(self._on_shared_connect)
+                self.server.on_client_disconnect(self.room.disconnect)
             else:
                 self.server.on_client_connect(self._on_connect)
                 self.server.on_client_disconnect(self._on_disconnect)
@@ -161,6 +172,11 @@ class LabApp:
         shown = "127.0.0.1" if host in ("0.0.0.0", "", "localhost") else host
         return f"http://{shown}:{self.port}"
 
+    @property
+    def presenter_url(self) -> str | None:
+        """Present mode: the page that steers (keep it to yourself); None in other modes."""
+        return f"{self.url}/?presenter={self.token}" if self.token else None
+
     def start(self) -> "LabApp":
         if self.shared is not None:
             self.shared.loop.start()
@@ -170,6 +186,8 @@ class LabApp:
     def stop(self) -> None:
         """Stop the pump, every simulation and the server; safe to call twice."""
         self._stop.set()
+        if self.room is not None:
+            self.room.close()
         if self._pump.is_alive():
             self._pump.join(5.0)
         with self._lock:
@@ -187,6 +205,8 @@ class LabApp:
             first, self._started_shared = not self._started_shared, True
         if first and self.autoplay and self.shared is not None:
             self.shared.loop.play()
+        if self.room is not None:
+            self.room.connect(client)
 
     # --- sandbox mode: a session per tab --------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:
@@ -234,7 +254,7 @@ class LabApp:
 
     # --- the pump thread ---------------------------------------------------------------------------
     def _run(self) -> None:
-        shared = self.mode == "shared"
+        shared = self.mode in ONE_ARM
         period = 1.0 / (SCENE_HZ if shared else SANDBOX_SCENE_HZ)
         plot_every = PLOT_EVERY if shared else SANDBOX_PLOT_EVERY
         text_every = TEXT_EVERY if shared else SANDBOX_TEXT_EVERY

@@ -52,9 +52,10 @@ def register_cli(subparsers) -> None:
     p.add_argument("--preset", help="start from a named parameter set (see `armlab presets`)")
     p.add_argument("--controller", help="start with this controller (default: the preset's, else epc-gsc)")
     p.add_argument("--model", help="MJCF path (default: models/elbow.xml)")
-    p.add_argument("--mode", choices=("shared", "sandbox"), default="shared",
+    p.add_argument("--mode", choices=("shared", "sandbox", "present"), default="shared",
                    help="shared: one arm every browser sees and controls (default); "
-                        "sandbox: every browser tab its own arm, controls and plots")
+                        "sandbox: every browser tab its own arm, controls and plots; "
+                        "present: one arm everyone watches, steered from the presenter's link")
     p.add_argument("--max-sessions", type=int, default=40,
                    help="sandbox mode: tabs served at once; the next one is told the lab is full (default 40)")
     p.add_argument("--paused", action="store_true",
@@ -75,8 +76,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.max_sessions < 1:
         return _fail("--max-sessions must be at least 1")
     if not is_loopback(args.host):
+        can = {"sandbox": "open a session on", "present": "watch"}.get(args.mode, "control")
         print(f"armlab: warning: listening on {args.host}: anyone who can reach this machine can "
-              f"{'open a session on' if args.mode == 'sandbox' else 'control'} the lab", file=sys.stderr)
+              f"{can} the lab", file=sys.stderr)
     asked = args.port  # given explicitly, a busy port is an error: it may already be on the board
     if asked is not None and not 0 <= asked <= 65535:
         return _fail(f"--port must be in [0, 65535], got {asked}")
@@ -93,9 +95,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     app.start()
     bound = app.server.get_host()
     where = f" (bound to {bound}:{app.port})" if bound not in ("127.0.0.1", "localhost") else ""
-    how = (f"sandbox: every tab its own arm, at most {app.max_sessions}" if args.mode == "sandbox"
-           else "shared: one arm for every browser")
+    how = {"sandbox": f"sandbox: every tab its own arm, at most {app.max_sessions}",
+           "present": "present: every browser watches one arm, the presenter steers"}.get(
+        args.mode, "shared: one arm for every browser")
     print(f"armlab lab: {app.url}{where}  ({how}; Ctrl-C to stop)", flush=True)
+    if app.presenter_url:  # its own line: the one link not to put on the board
+        print(f"armlab lab: presenter {app.presenter_url}  (open it yourself; keep it off the board)",
+              flush=True)
     serve_until_stopped(app)
     return 0
 

@@ -80,10 +80,13 @@ class LabControls:
     """Builds the control panel and keeps it in step with the loop."""
 
     def __init__(self, server: viser.ViserServer | viser.ClientHandle, loop: LabLoop, static_dir: Path,
-                 runs: RunShelf | None = None):
+                 runs: RunShelf | None = None, room=None, defaults: tuple[dict | None, str] | None = None):
         # ``server``: where the panel is built — the server's GUI (shared by every browser) or
-        # one client's (that tab only). ``runs``: the session's kept runs.
+        # one client's (that tab only). ``runs``: the session's kept runs. ``room`` (shared arm):
+        # told who changed what (:class:`armlab.lab.roles.Room`). ``defaults`` (values,
+        # controller): the server's starting setting, which *Reset to defaults* brings back.
         self.server, self.loop = server, loop
+        self.room, self.defaults = room, defaults
         self.runs = runs if runs is not None else RunShelf()
         self._closing = threading.Event()
         # the preset picked: name, values, controller, and the loop's setting count before it applied
@@ -123,8 +126,12 @@ class LabControls:
         self.play_btn.on_click(lambda _: self._toggle_play())
         row = gui.add_button_group("Step · reset", ("Step 1 ms", "Reset"))
         row.on_click(lambda e: self.loop.step(1) if e.target.value == "Step 1 ms" else self.loop.reset())
+        if self.defaults is not None:  # a shared arm: a newcomer finds the last person's edits
+            restore = gui.add_button("Reset to defaults", icon=viser.Icon.RESTORE,
+                                     hint="everyone's arm back to the server's starting values and controller")
+            restore.on_click(lambda e: self._restore_defaults(e))
         lo, hi = SPEED_RANGE
-        speed = gui.add_slider("Speed (× real time)", min=lo, max=hi, step=0.1, initial_value=1.0,
+        self.speed = speed = gui.add_slider("Speed (× real time)", min=lo, max=hi, step=0.1, initial_value=1.0,
                                marks=((lo, f"{lo:g}"), (1.0, "1"), (5.0, "5"), (hi, f"{hi:g}")),
                                hint="simulated seconds per wall-clock second")
         speed.on_update(lambda e: self._guard(e, self.loop.set_speed, speed.value))
@@ -285,6 +292,7 @@ class LabControls:
                 return
             self.shown[name] = value
         self._relabel(name, value)
+        self._tell_room(event, name, change_text(name, value))
 
     def _relabel(self, name: str, value: float) -> None:
         text = labelled_value(P.BY_NAME[name], value)
@@ -296,6 +304,7 @@ class LabControls:
         self._show_controller_groups(name)
         if event.client is not None:  # a user's choice, not a sync
             self._guard(event, self.loop.set_controller, name)
+            self._tell_room(event, "controller", f"Someone chose the {name} controller")
 
     def _on_trial_len(self, event) -> None:
         """A typed trial length outside its range is not kept: the box goes back, the notice says why."""
@@ -327,9 +336,37 @@ class LabControls:
             tell(event.client, "Preset not applied", str(exc), "red")
             return
         self.preset_md.content = f"**{name}** — {preset.summary}\n\n{preset.why}"
+        self._tell_room(event, "setting", f"Someone loaded the preset {name}")
         with self._lock:
             self._preset_applied = (name, P.resolve(preset.values), preset.controller or self.loop.status().controller,
                                     setting)
+
+    def _tell_room(self, event, what: str, text: str) -> None:
+        if self.room is not None:
+            self.room.changed(event.client, what, text)
+
+    def _restore_defaults(self, event) -> None:
+        """The server's starting values and controller, and the Run tab's own controls as a
+        fresh page shows them; the run restarts."""
+        values, controller = self.defaults
+        try:
+            self.loop.set_params(dict(values or {}), controller)
+        except P.ParamError as exc:
+            tell(event.client, "Not reset", str(exc), "red")
+            return
+        with self._lock:
+            self._preset_applied = None
+        options = tuple(o for o in self.preset.options if not o.startswith("custom (from "))
+        if options != self.preset.options:
+            self.preset.options = options
+        self.preset.value = options[0]
+        self.preset_md.content = "Pick a preset to load a figure's setting."
+        for handle, value in ((self.speed, 1.0), (self.trial_len, 5.0), (self.program, "hold"),
+                              (self.other, 30.0), (self.period, 6.0)):
+            if handle.value != value:  # assigning runs the control's own callback: the loop follows
+                handle.value = value
+        self._tell_room(event, "setting", "Someone reset the lab to its starting values")
+        tell(event.client, "Reset to defaults", "the starting values and controller; the run restarts", "blue")
 
     # Downloads: built in memory from this panel's own loop, sent to the asking tab only.
     def _download_csv(self, event) -> None:
@@ -419,6 +456,17 @@ class LabControls:
         color = {"error": "red", "warning": "yellow"}.get(kind, "blue")
         for client in audience(self.server):
             tell(client, title, body, color)
+
+
+def change_text(name: str, value: float) -> str:
+    """'Someone set Target angle to 60°': a change as the other pages are told it."""
+    p = P.BY_NAME[name]
+    label = param_label(p)
+    if label.endswith(f" ({p.unit})"):
+        label = label[: -len(p.unit) - 3]
+    shown = p.choice(value) or readable(value)
+    unit = "" if p.choices or p.unit == "-" else "°" if p.unit == "deg" else f" {p.unit}"
+    return f"Someone set {label} to {shown}{unit}"
 
 
 def readable(v: float) -> str:

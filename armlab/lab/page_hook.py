@@ -205,10 +205,16 @@ def script() -> str:
                       "banner": BANNER_TEXT, "narrow": NARROW_PX}
 
 
-def hook_html() -> str:
-    """The HTML that runs :func:`script` once when viser inserts it (an image that cannot load)."""
+def run_once_html(js: str) -> str:
+    """HTML that runs ``js`` each time viser inserts it (an image that cannot load): the script
+    must guard itself against running twice."""
     return (f'<img alt="" src="data:image/x-armlab," style="display:none" '
-            f'onerror="{html.escape(script(), quote=True)}">')
+            f'onerror="{html.escape(js, quote=True)}">')
+
+
+def hook_html() -> str:
+    """The HTML that runs :func:`script` once when viser inserts it."""
+    return run_once_html(script())
 
 
 def beat_html(n: int) -> str:

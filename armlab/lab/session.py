@@ -71,8 +71,9 @@ class LabSession:
     """A loop and its page on ``target`` (a ViserServer or a ClientHandle); ``close()`` frees it."""
 
     def __init__(self, target, loop: LabLoop, model, index, static_dir: Path, camera=None,
-                 plot_points: int = MAX_POINTS):
-        self.target, self.loop = target, loop
+                 plot_points: int = MAX_POINTS, room=None, defaults: tuple[dict | None, str] | None = None):
+        # ``room``, ``defaults``: a shared arm's who-changed-what notices and its Reset to defaults
+        self.target, self.loop, self.room = target, loop, room
         self.scene = MujocoScene(target, model, index, camera=camera)
         gui = target.gui
         gui.add_html(page_hook.hook_html())
@@ -82,7 +83,7 @@ class LabSession:
         gui.add_markdown("**armlab** · a muscle-driven elbow")
         gui.add_markdown(TRY_FIRST)
         self.runs = RunShelf()
-        self.controls = LabControls(target, loop, static_dir, self.runs)
+        self.controls = LabControls(target, loop, static_dir, self.runs, room=room, defaults=defaults)
         panel = gui.add_panel()
         with panel.add_tab("Plots", viser.Icon.CHART_LINE) as plots_tab:
             self.metrics_md = gui.add_markdown(format_metrics(None))
@@ -153,6 +154,8 @@ class LabSession:
         self.sweep.sync()
         for ev in self.loop.pop_events():
             self.controls.notify_all(ev.title, ev.message, ev.kind)
+        if self.room is not None:
+            self.room.tick()
 
     # --- lifecycle ---------------------------------------------------------------------------------
     def close(self) -> None:
