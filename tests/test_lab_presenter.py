@@ -82,6 +82,14 @@ def test_serve_present_prints_the_viewers_and_the_presenters_url(monkeypatch, ca
     assert len(token) >= 16 and served[1] != token  # random, not a fixed word
 
 
+def test_a_change_is_announced_by_its_name_value_and_unit():
+    from armlab.lab.gui import change_text
+
+    assert change_text("target_deg", 60.0) == "Someone set Target angle to 60°"
+    assert change_text("payload_kg", 0.25) == "Someone set Payload to 0.25 kg"
+    assert change_text("gsc.gate_mode", 1.0) == "Someone set Gate mode to error"
+
+
 def test_the_presenter_steers_a_viewer_only_watches(browser, present):  # noqa: F811
     app = present
     presenter = _open(browser, app.presenter_url)

@@ -25,7 +25,7 @@ import viser
 
 from ..plant import load_model
 from .loop import LabLoop, LoopGroup
-from .roles import Room
+from .roles import ROOM_MODES, Room
 from .session import LabSession
 
 SCENE_HZ = 40.0  # aim above the 30 Hz promise: a busy machine delays some frames
@@ -41,7 +41,7 @@ SANDBOX_TICK_S = 0.005  # the loop group's turn: every session's commands and st
 ENGINES = ("group", "threads")  # sandbox: all loops on one thread (measured cheaper), or one each
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 MODES = ("shared", "sandbox", "present")
-ONE_ARM = ("shared", "present")  # modes with one session on the server's GUI and scene
+ONE_ARM = ROOM_MODES  # one session on the server's GUI and scene
 # A tab that closes while the pump draws its page: the last messages go nowhere, as intended.
 warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection")
 # viser reports (its banner box, "Server stopped") on rich's global console, stdout by default;

@@ -33,7 +33,7 @@ from viser import _messages
 from .notify import tell
 from .page_hook import run_once_html
 
-MODES = ("shared", "present")
+ROOM_MODES = ("shared", "present")  # the modes with one arm for every page
 CLAIM_KEY = "armlab.claim."  # + the page's nonce; viser's localStorage API prefixes its own
 CLAIM_WAIT_S = 30.0  # how long the server asks a page for its claim before taking it as a viewer
 CLAIM_POLL_S = 0.3
@@ -139,8 +139,8 @@ class Room:
     """The pages that share one arm: who may steer (:meth:`may_steer`), and the change notices."""
 
     def __init__(self, server: viser.ViserServer, mode: str = "shared", token: str | None = None):
-        if mode not in MODES:
-            raise ValueError(f"unknown room mode '{mode}'; choose from {', '.join(MODES)}")
+        if mode not in ROOM_MODES:
+            raise ValueError(f"unknown room mode '{mode}'; choose from {', '.join(ROOM_MODES)}")
         if mode == "present" and not token:
             raise ValueError("present mode needs the presenter's token")
         self.server, self.mode, self.token = server, mode, token
