@@ -17,13 +17,30 @@ from test_lab_browser import FOREARM, _pose, browser  # noqa: F401  (browser: th
 from waiting import until
 
 TARGET = "Target angle (deg)"
+# Every notification's text a page showed, kept from its first moment: on a loaded machine
+# Playwright may look only after a short notice has closed.
+HEARD = """window.__heard = [];
+new MutationObserver(() => document.querySelectorAll('.mantine-Notifications-notification,.mantine-Notification-root')
+  .forEach((n) => { if (!window.__heard.includes(n.textContent)) window.__heard.push(n.textContent); }))
+  .observe(document, {childList: true, subtree: true, characterData: true});"""
 
 
-def _open(browser, url):
-    page = browser.new_page(viewport={"width": 1600, "height": 950})
-    page.goto(url)
-    page.get_by_text("Try this first").first.wait_for(timeout=30_000)
-    return page
+@pytest.fixture
+def pages(browser):  # noqa: F811
+    """Opens lab pages; closes them after the test, passed or not (an open page costs CPU)."""
+    opened = []
+
+    def open_page(url):
+        page = browser.new_page(viewport={"width": 1600, "height": 950})
+        opened.append(page)
+        page.add_init_script(HEARD)
+        page.goto(url)
+        page.get_by_text("Try this first").first.wait_for(timeout=60_000)
+        return page
+
+    yield open_page
+    for page in opened:
+        page.close()
 
 
 def _roles(app) -> list:
@@ -45,6 +62,11 @@ def _unlock_page(page) -> None:
     page.evaluate("() => document.querySelectorAll('[data-armlab-role]')"
                   ".forEach((e) => e.setAttribute('data-armlab-role', 'steer'))")
     until(lambda: not page.get_by_role("slider", name=TARGET).is_disabled(), 10)
+
+
+def _heard(page, text: str, timeout: float = 20.0) -> bool:
+    """Whether the page showed a notification containing ``text`` (see :data:`HEARD`)."""
+    return until(lambda: any(text in t for t in page.evaluate("() => window.__heard || []")), timeout)
 
 
 def _settled(app, seconds: float = 1.0):
@@ -90,16 +112,16 @@ def test_a_change_is_announced_by_its_name_value_and_unit():
     assert change_text("gsc.gate_mode", 1.0) == "Someone set Gate mode to error"
 
 
-def test_the_presenter_steers_a_viewer_only_watches(browser, present):  # noqa: F811
+def test_the_presenter_steers_a_viewer_only_watches(pages, present):
     app = present
-    presenter = _open(browser, app.presenter_url)
-    viewer = _open(browser, app.url)
-    wrong = _open(browser, app.url + "/?presenter=not-the-token")
+    presenter = pages(app.presenter_url)
+    viewer = pages(app.url)
+    wrong = pages(app.url + "/?presenter=not-the-token")
     assert until(lambda: _roles(app) == ["presenter", "viewer", "viewer"], 30), _roles(app)
     presenter.get_by_text("You are presenting").first.wait_for(timeout=10_000)
     for page in (viewer, wrong):
         page.get_by_text("Watching the presenter").first.wait_for(timeout=10_000)
-    wrong.get_by_text("Not the presenter's link").first.wait_for(timeout=10_000)
+    assert _heard(wrong, "Not the presenter's link")
     assert "presenter=" not in presenter.url  # off the address bar a projector shows
 
     # a viewer's controls are disabled on its page; the presenter's are not
@@ -139,14 +161,12 @@ def test_the_presenter_steers_a_viewer_only_watches(browser, present):  # noqa: 
     assert until(lambda: _pose(presenter, FOREARM) is not None and _pose(viewer, FOREARM) is not None)
     assert until(lambda: max(abs(a - b) for a, b in zip(_pose(presenter, FOREARM), _pose(viewer, FOREARM))) < 1e-3,
                  10), (_pose(presenter, FOREARM), _pose(viewer, FOREARM))
-    for page in (presenter, viewer, wrong):
-        page.close()
 
 
-def test_the_hand_over_lets_viewers_steer_and_the_hand_back_stops_them(browser, present):  # noqa: F811
+def test_the_hand_over_lets_viewers_steer_and_the_hand_back_stops_them(pages, present):
     app = present
-    presenter = _open(browser, app.presenter_url)
-    viewer = _open(browser, app.url)
+    presenter = pages(app.presenter_url)
+    viewer = pages(app.url)
     assert until(lambda: _roles(app) == ["presenter", "viewer"], 30), _roles(app)
     presenter.get_by_text("You are presenting").first.wait_for(timeout=10_000)
     assert until(lambda: viewer.get_by_role("slider", name=TARGET).is_disabled(), 10)
@@ -157,7 +177,7 @@ def test_the_hand_over_lets_viewers_steer_and_the_hand_back_stops_them(browser, 
     _press(viewer, "Home")
     assert app.loop.wait_for(lambda s: s.target_deg == 0.0, 10), app.loop.status().target_deg
     # the presenter hears who changed what (after a hand-over the room is as shared mode)
-    presenter.get_by_text("Someone set Target angle to 0°").first.wait_for(timeout=10_000)
+    assert _heard(presenter, "Someone set Target angle to 0°")
 
     presenter.get_by_role("button", name="Take back control").click()
     viewer.get_by_text("Watching the presenter").first.wait_for(timeout=10_000)
@@ -166,35 +186,32 @@ def test_the_hand_over_lets_viewers_steer_and_the_hand_back_stops_them(browser, 
     _press(viewer, "End")
     assert until(lambda: _slider_value(viewer) == 130.0, 10), "the altered page did not even try"
     assert _settled(app)["target_deg"] == 0.0
-    presenter.close()
-    viewer.close()
 
 
-def test_shared_mode_tells_the_others_and_resets_to_defaults(browser):  # noqa: F811
+def test_shared_mode_tells_the_others_and_resets_to_defaults(pages):
     from armlab.lab.app import LabApp
 
     app = LabApp(port=0, controller="epc", mode="shared").start()
     try:
-        first, second = _open(browser, app.url), _open(browser, app.url)
+        first, second = pages(app.url), pages(app.url)
         assert until(lambda: len(app.server.get_clients()) == 2, 30)
         start = dict(app.loop.status().values)
         assert start["target_deg"] != 0.0
         _press(first, "Home")
         assert app.loop.wait_for(lambda s: s.target_deg == 0.0, 10)
-        second.get_by_text("Someone set Target angle to 0°").first.wait_for(timeout=10_000)
+        assert _heard(second, "Someone set Target angle to 0°")
+        first.get_by_role("tab", name="Controller").click()
         first.get_by_role("combobox", name="Controller").click()
         first.get_by_role("option", name="fepc", exact=True).click()
         assert app.loop.wait_for(lambda s: s.controller == "fepc", 10)
-        second.get_by_text("Someone chose the fepc controller").first.wait_for(timeout=10_000)
-        time.sleep(1.0)
-        assert first.get_by_text("Someone set Target angle").count() == 0  # not told of its own change
+        first.get_by_role("tab", name="Run").click()
+        assert _heard(second, "Someone chose the fepc controller")
+        assert not _heard(first, "Someone set Target angle", 1.0)  # not told of its own change
 
         second.get_by_role("button", name="Reset to defaults").click()
         assert app.loop.wait_for(lambda s: s.values == start and s.controller == "epc", 10), \
             (app.loop.status().controller, app.loop.status().target_deg)
         assert until(lambda: _slider_value(first) == start["target_deg"], 10)
-        first.get_by_text("Someone reset the lab to its starting values").first.wait_for(timeout=10_000)
-        first.close()
-        second.close()
+        assert _heard(first, "Someone reset the lab to its starting values")
     finally:
         app.stop()
