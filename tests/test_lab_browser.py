@@ -295,7 +295,7 @@ def test_a_bad_typed_value_reverts_and_says_the_range(browser, lab):
     box.focus()
     box.fill("")
     box.press_sequentially("abc")
-    page.get_by_role("button", name="Reset").click()  # leaving the box commits it
+    page.get_by_role("button", name="Reset", exact=True).click()  # leaving the box commits it
     notice = page.locator("#armlab-notice")
     notice.wait_for(timeout=10_000)
     assert "not a number" in notice.inner_text() and "0 to 130" in notice.inner_text()
