@@ -106,7 +106,7 @@ def test_sandbox_sessions_are_independent_limited_and_freed(pool, sandbox):
         pool.close(t)
     assert _until(lambda: not sandbox.sessions() and len(sandbox.group) == 0)
     sandbox.stop()
-    assert _lab_threads() == [n for n in threads_before if n not in ("armlab-pump", "armlab-sim-group")]
+    assert _lab_threads() == [n for n in threads_before if n not in ("armlab-pump", "armlab-sim-group", "armlab-build")]
 
 
 def test_disconnect_mid_update_mid_trial_mid_download(pool, sandbox, capfd):

@@ -6,6 +6,9 @@ more CPU than the server they measure. It does what a tab does on the wire: conn
 decodes every window the server sends (zstd-compressed msgpack, then raw 8-byte-aligned
 buffers), keeps the GUI elements by label, counts scene frames and plot updates, collects
 notifications, modals and file downloads, and can set a control, click a button or upload a file.
+It also notes when its lab first *worked* (:meth:`VirtualTab.working`): the controls, a scene
+frame and a plot refresh have all arrived — what a student sees as "the lab has loaded".
+:class:`SlowTab` is the same tab on a slow network: it reads at a set byte rate, or not at all.
 
 It leans on viser's private message classes (``viser.infra._messages``) for the outgoing side,
 so it is pinned to the installed viser version, as a browser page is.
@@ -14,6 +17,7 @@ so it is pinned to the installed viser version, as a browser page is.
 from __future__ import annotations
 
 import asyncio
+import socket
 import threading
 import time
 import uuid as uuidlib
@@ -66,7 +70,10 @@ class Gui:
 class TabState:
     """What one stand-in tab has received so far (read it from any thread)."""
 
-    connected_at: float = 0.0
+    opened_at: float = 0.0  # perf_counter when the tab began to connect
+    connected_at: float = 0.0  # ... when the websocket was open
+    working_at: float | None = None  # ... when controls, a scene frame and a plot refresh had all come
+    working_bytes: int = 0  # bytes received by then (the first page's weight on the network)
     windows: int = 0
     bytes_in: int = 0
     frames: list[float] = field(default_factory=list)  # arrival times of scene frames
@@ -90,12 +97,16 @@ class VirtualTab:
         self._lock = threading.Lock()
 
     # --- wire ---------------------------------------------------------------------------------------
-    async def run(self, until: asyncio.Event) -> None:
-        """Connect, receive until ``until`` is set or the server closes, then close."""
+    def _connect(self):
         import websockets
 
-        async with websockets.connect(self.url, subprotocols=[f"viser-v{viser.__version__}"],
-                                      max_size=None, compression=None) as ws:
+        return websockets.connect(self.url, subprotocols=[f"viser-v{viser.__version__}"],
+                                  max_size=None, compression=None)
+
+    async def run(self, until: asyncio.Event) -> None:
+        """Connect, receive until ``until`` is set or the server closes, then close."""
+        self.state.opened_at = time.perf_counter()
+        async with self._connect() as ws:
             self._ws = ws
             self.state.connected_at = time.perf_counter()
             await self._send(vm.ViewerCameraMessage(
@@ -153,6 +164,22 @@ class VirtualTab:
                             del self._transfers[m["transfer_uuid"]]
             if moved:
                 s.frames.append(now)
+            if s.working_at is None and s.frames and s.plots and self._has_controls():
+                s.working_at, s.working_bytes = now, s.bytes_in
+
+    def _has_controls(self) -> bool:
+        return any(g.kind == "GuiButtonMessage" and g.props.get("label") in ("Play", "Pause")
+                   for g in self.state.gui.values())
+
+    def working(self) -> float | None:
+        """Seconds from starting to connect until the lab worked at this tab, or None (not yet)."""
+        w = self.state.working_at
+        return None if w is None else w - self.state.opened_at
+
+    @property
+    def refused(self) -> bool:
+        """The server said the lab is full."""
+        return "The lab is full" in self.state.modals
 
     def _first_plot(self, g: Gui) -> bool:
         for other in self.state.gui.values():
@@ -204,6 +231,54 @@ class VirtualTab:
                                                  part_index=i, content=p))
 
 
+class SlowTab(VirtualTab):
+    """A tab behind a slow link: it takes at most ``rate`` bytes/s off the socket, or none while
+    :attr:`reading` is cleared. Its socket's receive buffer is small (``rcvbuf`` bytes) and the
+    websocket library keeps one frame, so what it does not read stays on the server's side —
+    where a real slow network leaves it.
+    """
+
+    def __init__(self, url: str, rate: float = 4096.0, rcvbuf: int = 16 * 1024):
+        super().__init__(url)
+        self.rate, self.rcvbuf = float(rate), int(rcvbuf)
+        self.reading = asyncio.Event()  # set: reads (at ``rate``); clear: reads nothing
+        self.reading.set()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    async def run(self, until: asyncio.Event) -> None:
+        self._loop = asyncio.get_running_loop()
+        await super().run(until)
+
+    def pause(self) -> None:
+        """Stop reading (from any thread): the link stalls."""
+        self._loop.call_soon_threadsafe(self.reading.clear)
+
+    def resume(self, rate: float | None = None) -> None:
+        """Read again (from any thread), at ``rate`` bytes/s if given (0: as fast as it comes)."""
+        if rate is not None:
+            self.rate = float(rate)
+        self._loop.call_soon_threadsafe(self.reading.set)
+
+    def _connect(self):
+        import websockets
+
+        host, _, port = self.url.split("://", 1)[1].split("/", 1)[0].rpartition(":")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf)  # before connect: sets the window
+        sock.connect((host, int(port)))
+        sock.setblocking(False)
+        return websockets.connect(self.url, sock=sock, subprotocols=[f"viser-v{viser.__version__}"],
+                                  max_size=None, compression=None, max_queue=1)
+
+    async def _receive(self, ws) -> None:
+        while True:
+            await self.reading.wait()
+            raw = await ws.recv()
+            self._on_window(raw)
+            if self.rate > 0:
+                await asyncio.sleep(len(raw) / self.rate)
+
+
 class TabPool:
     """Stand-in tabs on a background asyncio thread, driven from ordinary (test) code."""
 
@@ -216,8 +291,9 @@ class TabPool:
     def call(self, coro, timeout: float = 30.0):
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
 
-    def open(self, url: str) -> VirtualTab:
-        tab = VirtualTab(url)
+    def open(self, url: str, tab: VirtualTab | None = None) -> VirtualTab:
+        """Start a tab on ``url`` (a :class:`VirtualTab`, or the one given, e.g. a SlowTab)."""
+        tab = tab if tab is not None else VirtualTab(url)
 
         async def make():
             return asyncio.Event()

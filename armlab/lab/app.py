@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import gc
+import queue
 import sys
 import threading
 import time
@@ -45,6 +46,7 @@ warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection"
 # stderr with the other logs. armlab prints its own one-line banner.
 rich.get_console().stderr = True
 MAX_SESSIONS = 40
+BUILD_REST = 1.0  # after building a session, the builder rests this many times as long as the build took
 
 
 def _malloc_trim():
@@ -104,6 +106,12 @@ class LabApp:
         self._sessions: dict[int, LabSession] = {}  # client id (or -1: shared) → session
         self._building: set[int] = set()  # client ids whose session is being built
         self._gone: set[int] = set()  # clients that left while their session was being built
+        # Sandbox: sessions are built one at a time on a thread of their own, not in viser's
+        # callback pool, where 30 arrivals built at once and starved the running arms (see
+        # _build_worker); a None in the queue stops it.
+        self._to_build: queue.Queue = queue.Queue()
+        self._builder = threading.Thread(target=self._build_worker, name="armlab-build", daemon=True)
+        self._trim_due = threading.Event()  # a session closed: hand its memory back when idle
         self.shared: LabSession | None = None
         self.engine = engine
         self.group = LoopGroup(SANDBOX_TICK_S) if mode == "sandbox" and engine == "group" else None
@@ -164,6 +172,8 @@ class LabApp:
     def start(self) -> "LabApp":
         if self.shared is not None:
             self.shared.loop.start()
+        else:
+            self._builder.start()
         self._pump.start()
         return self
 
@@ -172,6 +182,9 @@ class LabApp:
         self._stop.set()
         if self._pump.is_alive():
             self._pump.join(5.0)
+        if self._builder.is_alive():
+            self._to_build.put(None)
+            self._builder.join(5.0)
         with self._lock:
             sessions = list(self._sessions.values())
             self._sessions.clear()
@@ -190,6 +203,11 @@ class LabApp:
 
     # --- sandbox mode: a session per tab --------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:
+        """A tab arrived: reserve it a place and queue its build, or tell it the lab is full.
+
+        Runs in viser's callback pool and returns at once, so a class arriving together neither
+        fills that pool (every tab's button clicks run there too) nor builds thirty pages at once.
+        """
         cid = client.client_id
         with self._lock:
             full = len(self._sessions) + len(self._building) >= self.max_sessions
@@ -201,17 +219,46 @@ class LabApp:
             with client.gui.add_modal("The lab is full"):
                 client.gui.add_markdown(full_message(self.max_sessions))
             return
+        self._to_build.put(client)
+
+    def _build_worker(self) -> None:
+        """Build queued sessions one at a time, resting between builds; free closed ones' memory.
+
+        Measured with ``python -m armlab.harness.storm --tabs 30 --within 5``: built in the
+        callback pool, thirty builds at once held the interpreter lock so much that the arms
+        already running fell a second behind (simulated time dropped); one at a time with a rest
+        as long as the build, every arm keeps its pace and each tab still works within a second.
+        """
+        while not self._stop.is_set():
+            try:
+                client = self._to_build.get(timeout=0.5)
+            except queue.Empty:
+                if self._trim_due.is_set():  # no arrivals: now the memory of closed sessions
+                    self._trim_due.clear()
+                    release_freed_memory()
+                continue
+            if client is None:
+                return
+            t0 = time.perf_counter()
+            self._build(client)
+            self._stop.wait(BUILD_REST * (time.perf_counter() - t0))
+
+    def _build(self, client: viser.ClientHandle) -> None:
+        cid = client.client_id
         session = None
-        try:
-            values, controller, model_path = self._defaults
-            loop = LabLoop(values, controller, model_path, tick_s=SANDBOX_TICK_S)
-            session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
-                                 camera=self.server.initial_camera, plot_points=SANDBOX_PLOT_POINTS)
-            loop.start(self.group)
-            if self.autoplay:
-                loop.play()
-        except Exception as exc:  # one tab's failed build must not take the server down
-            print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        with self._lock:
+            left = cid in self._gone
+        if not left:  # a tab that closed while it waited is not built
+            try:
+                values, controller, model_path = self._defaults
+                loop = LabLoop(values, controller, model_path, tick_s=SANDBOX_TICK_S)
+                session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
+                                     camera=self.server.initial_camera, plot_points=SANDBOX_PLOT_POINTS)
+                loop.start(self.group)
+                if self.autoplay:
+                    loop.play()
+            except Exception as exc:  # one tab's failed build must not take the server down
+                print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         with self._lock:
             self._building.discard(cid)
             left = cid in self._gone or self._stop.is_set()
@@ -230,7 +277,7 @@ class LabApp:
         if session is not None:
             session.close()
             del session
-            release_freed_memory()
+            self._trim_due.set()  # the builder collects once the arrivals are done, not per tab
 
     # --- the pump thread ---------------------------------------------------------------------------
     def _run(self) -> None:
