@@ -17,6 +17,7 @@ so it is pinned to the installed viser version, as a browser page is.
 from __future__ import annotations
 
 import asyncio
+import re
 import socket
 import threading
 import time
@@ -29,6 +30,7 @@ import zstandard
 from viser import _messages as vm
 
 SCENE_PREFIX = "/arm/body"  # a window moving one of these nodes is one scene frame
+_SIM_TIME = re.compile(r"· t = ([0-9.]+) s ·")  # armlab.lab.gui.status_text
 
 
 def _align8(n: int) -> int:
@@ -175,6 +177,14 @@ class VirtualTab:
         """Seconds from starting to connect until the lab worked at this tab, or None (not yet)."""
         w = self.state.working_at
         return None if w is None else w - self.state.opened_at
+
+    def shown_time(self) -> float | None:
+        """The simulated time the status line shows at this tab ("t = 12.34 s"), or None."""
+        for text in self.markdown():
+            m = _SIM_TIME.search(text)
+            if m:
+                return float(m.group(1))
+        return None
 
     @property
     def refused(self) -> bool:

@@ -94,6 +94,8 @@ class LabSession:
         panel.set_width(520)
         self.frames = 0  # scene frames sent
         self.plot_updates = 0
+        self.skipped = 0  # pump rounds not drawn: the tab had not taken the last ones (app, backlog)
+        self.owed = False  # a round was skipped: the next one draws plots and text too
         self._last_version = -1  # status version of the last scene frame
         self._plotted = (-1, -1)  # (status version, kept runs' version) last plotted
         self._live_rows = int(LIVE_WINDOW_S / (loop.dt * loop.record_every)) + 1
