@@ -4,8 +4,9 @@
     python -m armlab.harness.slowlink --witnesses 4 --rate 2048 --seconds 20 --json
 
 The server runs here; the tabs in a child process. ``--witnesses`` ordinary tabs and one
-:class:`~armlab.harness.wsclient.SlowTab` connect, every arm plays a step program, then three
-phases: the slow tab reads ``--rate`` bytes/s for ``--seconds``; it stops reading for
+:class:`~armlab.harness.wsclient.SlowTab` connect, every arm plays a step program, then four
+phases: a control, the slow tab reading as fast as it can for ``--seconds`` (what the machine's
+own load costs the others); it reads ``--rate`` bytes/s for ``--seconds``; it stops reading for
 ``--seconds``; it reads as fast as it can until its status line shows the arm's current
 simulated time again (or ``--seconds`` pass). Reported per phase: the most bytes queued on the server for the slow tab
 (asyncio's buffer and the kernel's send queue, :func:`armlab.lab.backlog.unsent_bytes`), the
@@ -26,26 +27,27 @@ import time
 from .load import ROOT, paced_speed, rss_mb
 
 SAMPLE_S = 0.1
-PHASES = ("slow", "stalled", "resumed")
+PHASES = ("control", "slow", "stalled", "resumed")
 CURRENT_S = 1.0  # a status line this close to the arm's simulated time is current
 
 
 # --- the child process: tabs ------------------------------------------------------------------------
 def _tabs_main(url: str, witnesses: int, rate: float) -> int:
-    """Open the tabs, print 'ready'; then obey 'pause', 'resume', 'report', 'close' on stdin."""
+    """Open the tabs, print 'ready'; then obey 'slow', 'pause', 'resume', 'report', 'close' on stdin."""
     from .wsclient import SlowTab, TabPool
 
     pool = TabPool()
     tabs = [pool.open(url) for _ in range(witnesses)]
-    slow = pool.open(url, SlowTab(url, rate=0.0))  # its first page at full speed, then slow
+    slow = pool.open(url, SlowTab(url, rate=0.0))  # its first page and the control phase at full speed
     end = time.monotonic() + 60
     while time.monotonic() < end and not all(t.working() is not None for t in tabs + [slow]):
         time.sleep(0.05)
-    slow.rate = rate
     print(json.dumps({"ready": [t.working() for t in tabs + [slow]]}), flush=True)
     for line in sys.stdin:
         cmd = line.strip()
-        if cmd == "pause":
+        if cmd == "slow":
+            slow.rate = rate
+        elif cmd == "pause":
             slow.pause()
         elif cmd == "resume":
             slow.resume(0.0)
@@ -100,7 +102,9 @@ def run_slowlink(witnesses: int = 2, rate: float = 4096.0, seconds: float = 15.0
         time.sleep(1.0)
         rss0 = rss_mb()
         for name in PHASES:
-            if name == "stalled":
+            if name == "slow":
+                ask("slow")
+            elif name == "stalled":
                 ask("pause")
             elif name == "resumed":
                 ask("resume")
