@@ -108,7 +108,7 @@ def run_slowlink(witnesses: int = 2, rate: float = 4096.0, seconds: float = 15.0
                 ask("pause")
             elif name == "resumed":
                 ask("resume")
-            st0, w0 = {k: s.loop.status() for k, s in others.items()}, time.perf_counter()
+            st0, w0, c0 = {k: s.loop.status() for k, s in others.items()}, time.perf_counter(), time.process_time()
             tab0, skipped0 = ask("report"), getattr(slow_session, "skipped", 0)
             most_bytes = most_msgs = 0
             caught_up_s = None
@@ -122,10 +122,10 @@ def run_slowlink(witnesses: int = 2, rate: float = 4096.0, seconds: float = 15.0
                     if tab["shown_t"] is not None and tab["shown_t"] >= now - CURRENT_S:
                         caught_up_s = time.perf_counter() - w0
                         break
-            wall = time.perf_counter() - w0
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
             st1, tab1 = {k: s.loop.status() for k, s in others.items()}, ask("report")
             phases[name] = {
-                "seconds": round(wall, 2),
+                "seconds": round(wall, 2), "server_cpu_cores": round(cpu / wall, 2),
                 "max_queued_kb": round(most_bytes / 1024, 1), "max_queued_messages": most_msgs,
                 "slow_tab_frames_per_s": round((tab1["frames"] - tab0["frames"]) / wall, 1),
                 "slow_tab_kb_per_s": round((tab1["bytes"] - tab0["bytes"]) / wall / 1024, 1),
@@ -164,7 +164,7 @@ def format_slowlink(r: dict) -> str:
             f"it got {p['slow_tab_frames_per_s']:g} frames/s ({p['slow_tab_kb_per_s']:g} KB/s), showed the arm "
             f"{p['slow_tab_behind_s']} s behind, {p['rounds_dropped_for_slow_tab']} rounds dropped; "
             f"others {p['others_paced_speed']} x real time, dropped {p['others_dropped_sim_s']} s, "
-            f"{p['others_tab_frames_per_s']} frames/s"
+            f"{p['others_tab_frames_per_s']} frames/s; server CPU {p['server_cpu_cores']:g} cores"
             + (f"; current again after {p['caught_up_s']} s" if "caught_up_s" in p else ""))
     lines.append(f"  slow tab disconnected: {r['slow_tab_disconnected']}; server memory +{r['server_rss_growth_mb']:g} MB")
     return "\n".join(lines)
