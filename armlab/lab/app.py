@@ -2,10 +2,11 @@
 
 Two modes. ``shared``: one :class:`LabSession` on the server's GUI and scene — every browser
 sees and controls the same arm. ``sandbox``: a session per browser tab, built on that client's
-GUI and scene when it connects and freed when it disconnects; past ``max_sessions`` a tab gets
-a "lab is full" message instead. One pump thread redraws every session from its loop's
-published status: the scene at 40 Hz, plots at 13 Hz, text at 5 Hz. It never touches the
-simulation — only snapshots and the run record.
+GUI and scene when it connects (one at a time, on the builder thread) and freed when it
+disconnects; past ``max_sessions`` a tab gets a "lab is full" message instead. One pump thread
+redraws every session from its loop's published status: the scene at 40 Hz, plots at 13 Hz,
+text at 5 Hz, skipping a tab that has not taken what it was sent (:mod:`.backlog`). It never
+touches the simulation — only snapshots and the run record.
 """
 
 from __future__ import annotations
