@@ -230,8 +230,9 @@ class LabApp:
 
         Measured with ``python -m armlab.harness.storm --tabs 30 --within 5``: built in the
         callback pool, thirty builds at once held the interpreter lock so much that the arms
-        already running fell a second behind (simulated time dropped); one at a time with a rest
-        as long as the build, every arm keeps its pace and each tab still works within a second.
+        already running fell up to 1.7 s behind (simulated time dropped, new arms paused, load
+        average 3–9); one at a time with a rest as long as the build, none dropped, and every tab
+        still worked within 5 s (median under 2 s) even at load average 15–20.
         """
         while not self._stop.is_set():
             try:
