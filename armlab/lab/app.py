@@ -2,18 +2,21 @@
 
 Three modes. ``shared``: one :class:`LabSession` on the server's GUI and scene — every browser
 sees and controls the same arm. ``present``: the same one arm, steered only from the page opened
-with the presenter's link (:mod:`armlab.lab.roles`) until the presenter hands over. ``sandbox``: a session per browser tab, built on that client's
-GUI and scene when it connects and freed when it disconnects; past ``max_sessions`` a tab gets
-a "lab is full" message instead. One pump thread redraws every session from its loop's
+with the presenter's link (:mod:`armlab.lab.roles`) until the presenter hands over.
+``sandbox``: a session per browser tab, built on that client's GUI and scene when it connects
+(one at a time, on the builder thread) and freed when it disconnects; past ``max_sessions`` a
+tab gets a "lab is full" message instead. One pump thread redraws every session from its loop's
 published status: the scene at 30 Hz, plots at 10 Hz, text at about 4 Hz (sandbox: 20, 10 and
-2.5 Hz), each session's frame grouped into one websocket window. It never touches the
-simulation — only snapshots and the run record.
+2.5 Hz), each session's frame grouped into one websocket window, skipping a tab that has not
+taken what it was sent (:mod:`.backlog`). It never touches the simulation — only snapshots and
+the run record.
 """
 
 from __future__ import annotations
 
 import ctypes
 import gc
+import queue
 import secrets
 import sys
 import threading
@@ -25,6 +28,8 @@ import rich
 import viser
 
 from ..plant import load_model
+from . import viser_speedup
+from .backlog import MAX_BACKLOG_BYTES, unsent_bytes
 from .loop import LabLoop, LoopGroup
 from .roles import ROOM_MODES, Room
 from .session import LabSession
@@ -52,6 +57,7 @@ warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection"
 # stderr with the other logs. armlab prints its own one-line banner.
 rich.get_console().stderr = True
 MAX_SESSIONS = 40
+BUILD_REST = 1.0  # after building a session, the builder rests this many times as long as the build took
 
 
 def _malloc_trim():
@@ -102,6 +108,7 @@ class LabApp:
         if max_sessions < 1:
             raise ValueError("max_sessions must be at least 1")
         self.mode, self.max_sessions = mode, int(max_sessions)
+        viser_speedup.apply()  # pages build in ~60 % of the time (measured per session)
         # alive on arrival: a tab's arm (sandbox) or the shared arm (first visitor) starts playing
         self.autoplay = bool(autoplay)
         self._started_shared = False
@@ -111,6 +118,12 @@ class LabApp:
         self._sessions: dict[int, LabSession] = {}  # client id (or -1: shared) → session
         self._building: set[int] = set()  # client ids whose session is being built
         self._gone: set[int] = set()  # clients that left while their session was being built
+        # Sandbox: sessions are built one at a time on a thread of their own, not in viser's
+        # callback pool, where 30 arrivals built at once and starved the running arms (see
+        # _build_worker); a None in the queue stops it.
+        self._to_build: queue.Queue = queue.Queue()
+        self._builder = threading.Thread(target=self._build_worker, name="armlab-build", daemon=True)
+        self._trim_due = threading.Event()  # a session closed: hand its memory back when idle
         self.shared: LabSession | None = None
         self.engine = engine
         self.group = LoopGroup(SANDBOX_TICK_S) if mode == "sandbox" and engine == "group" else None
@@ -183,6 +196,8 @@ class LabApp:
     def start(self) -> "LabApp":
         if self.shared is not None:
             self.shared.loop.start()
+        else:
+            self._builder.start()
         self._pump.start()
         return self
 
@@ -193,6 +208,9 @@ class LabApp:
             self.room.close()
         if self._pump.is_alive():
             self._pump.join(5.0)
+        if self._builder.is_alive():
+            self._to_build.put(None)
+            self._builder.join(5.0)
         with self._lock:
             sessions = list(self._sessions.values())
             self._sessions.clear()
@@ -213,6 +231,11 @@ class LabApp:
 
     # --- sandbox mode: a session per tab --------------------------------------------------------------
     def _on_connect(self, client: viser.ClientHandle) -> None:
+        """A tab arrived: reserve it a place and queue its build, or tell it the lab is full.
+
+        Runs in viser's callback pool and returns at once, so a class arriving together neither
+        fills that pool (every tab's button clicks run there too) nor builds thirty pages at once.
+        """
         cid = client.client_id
         with self._lock:
             full = len(self._sessions) + len(self._building) >= self.max_sessions
@@ -224,17 +247,47 @@ class LabApp:
             with client.gui.add_modal("The lab is full"):
                 client.gui.add_markdown(full_message(self.max_sessions))
             return
+        self._to_build.put(client)
+
+    def _build_worker(self) -> None:
+        """Build queued sessions one at a time, resting between builds; free closed ones' memory.
+
+        Measured with ``python -m armlab.harness.storm --tabs 30 --within 5``: built in the
+        callback pool, thirty builds at once held the interpreter lock so much that the arms
+        already running fell up to 1.7 s behind (simulated time dropped, new arms paused, load
+        average 3–9); one at a time with a rest as long as the build, none dropped, and every tab
+        still worked within 5 s (median under 2 s) even at load average 15–20.
+        """
+        while not self._stop.is_set():
+            try:
+                client = self._to_build.get(timeout=0.5)
+            except queue.Empty:
+                if self._trim_due.is_set():  # no arrivals: now the memory of closed sessions
+                    self._trim_due.clear()
+                    release_freed_memory()
+                continue
+            if client is None:
+                return
+            t0 = time.perf_counter()
+            self._build(client)
+            self._stop.wait(BUILD_REST * (time.perf_counter() - t0))
+
+    def _build(self, client: viser.ClientHandle) -> None:
+        cid = client.client_id
         session = None
-        try:
-            values, controller, model_path = self._defaults
-            loop = LabLoop(values, controller, model_path, tick_s=SANDBOX_TICK_S)
-            session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
-                                 camera=self.server.initial_camera, plot_points=SANDBOX_PLOT_POINTS)
-            loop.start(self.group)
-            if self.autoplay:
-                loop.play()
-        except Exception as exc:  # one tab's failed build must not take the server down
-            print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        with self._lock:
+            left = cid in self._gone
+        if not left:  # a tab that closed while it waited is not built
+            try:
+                values, controller, model_path = self._defaults
+                loop = LabLoop(values, controller, model_path, tick_s=SANDBOX_TICK_S)
+                session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
+                                     camera=self.server.initial_camera, plot_points=SANDBOX_PLOT_POINTS)
+                loop.start(self.group)
+                if self.autoplay:
+                    loop.play()
+            except Exception as exc:  # one tab's failed build must not take the server down
+                print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         with self._lock:
             self._building.discard(cid)
             left = cid in self._gone or self._stop.is_set()
@@ -253,7 +306,7 @@ class LabApp:
         if session is not None:
             session.close()
             del session
-            release_freed_memory()
+            self._trim_due.set()  # the builder collects once the arrivals are done, not per tab
 
     # --- the pump thread ---------------------------------------------------------------------------
     def _run(self) -> None:
@@ -264,19 +317,24 @@ class LabApp:
         next_t = time.perf_counter()
         n = 0
         while not self._stop.is_set():
-            for session in self.sessions().values():
+            for cid, session in self.sessions().items():
                 if self._stop.is_set():  # a pass over many tabs on a busy machine: stop() waits for no more
                     break
                 if session.closed:
                     continue
+                if cid >= 0 and unsent_bytes(self.server, cid) > MAX_BACKLOG_BYTES:
+                    session.skipped += 1  # its tab is behind on the wire: this round is dropped
+                    session.owed = True
+                    continue
+                owed, session.owed = session.owed, False  # caught up: its whole page, now
                 try:
                     # one window per session and pass: each message outside it wakes viser's
                     # event loop on its own (measured: most of the pump's cost at 16 tabs)
                     with session.target.atomic():
                         session.draw_scene()
-                        if n % plot_every == 0:
+                        if n % plot_every == 0 or owed:
                             session.draw_plots()
-                        if n % text_every == 0:
+                        if n % text_every == 0 or owed:
                             session.draw_text()
                 except Exception as exc:  # a drawing problem (or a tab just gone) must not stop the lab
                     if not session.closed:
