@@ -355,3 +355,21 @@ def test_a_run_copied_while_the_controller_changes_is_of_one_run():
         assert len(seen) >= 2, "the controller never changed while copying"
     finally:
         loop.stop()
+
+
+@pytest.mark.parametrize("controller", ["constant", "epc", "fepc", "epc-gsc", "fepc-gsc", "fepc-then-gsc"])
+def test_lab_stepping_is_the_headless_trial_row_by_row(controller):
+    """The lab's loop steps the arm exactly as ``armlab run`` does: the same rows, bit for bit,
+    however its steps are cut into turns (the pacing hands it uneven chunks)."""
+    values = P.resolve({"target_deg": 60.0, "initial_deg": 10.0})
+    steps = 1500
+    loop = LabLoop(values, controller=controller)
+    for n in (1, 9, 10, 333, 17, steps - 370):  # 1500 steps in all
+        loop._advance(n)
+    assert loop.sim.time == pytest.approx(steps * loop.dt)
+    columns, rows = loop.record.table()
+    trial = run_trial(values, controller, steps * loop.dt, record_every=loop.record_every)
+    keep = [columns.index(c) for c in trial.columns]
+    assert len(rows) == len(trial.data) == steps // loop.record_every + 1
+    assert np.array_equal(rows[:, keep], trial.data, equal_nan=True)
+    assert np.all(rows[:, columns.index("lab.target_deg")] == 60.0)
