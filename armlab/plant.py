@@ -128,9 +128,13 @@ def _jacobian_entry(model: mujoco.MjModel, tendon: int, dof: int) -> int:
 
 def moment_arms(data: mujoco.MjData, index: PlantIndex) -> tuple[float, float]:
     """−∂ℓ/∂q of the (flexor, extensor) tendons at the pose in ``data`` (m); positive flexes."""
-    j = data.ten_J
-    kf, ke = index.ten_j_entries
-    return (-float(j[kf]) if kf >= 0 else 0.0), (-float(j[ke]) if ke >= 0 else 0.0)
+    return moment_arms_of(data.ten_J, index.ten_j_entries)
+
+
+def moment_arms_of(ten_j, entries: tuple[int, int]) -> tuple[float, float]:
+    """:func:`moment_arms` from a held ``data.ten_J`` view and ``PlantIndex.ten_j_entries``."""
+    kf, ke = entries
+    return (-float(ten_j[kf]) if kf >= 0 else 0.0), (-float(ten_j[ke]) if ke >= 0 else 0.0)
 
 
 def plant_values(values: dict[str, float]) -> dict[str, float]:

@@ -16,7 +16,7 @@ import mujoco
 
 from . import params as P
 from .muscle import MIN_ACTIVATION, MuscleEval
-from .plant import MUSCLES, ModelError, apply_plant_params, load_model, moment_arms, muscle_models
+from .plant import MUSCLES, ModelError, apply_plant_params, load_model, moment_arms, moment_arms_of, muscle_models
 from .stepping import advance_activation, advance_fiber_length
 
 # An angle this far past the joint's range means the soft limit gave way, not contact.
@@ -78,12 +78,11 @@ class Snapshot(NamedTuple):
         return [SNAPSHOT_UNITS[c.split(".")[0]] for c in cls.columns()]
 
     def row(self) -> list[float]:
-        out: list[float] = []
-        for v in self:
-            if type(v) is tuple:
-                out += v
-            else:
-                out.append(v)
+        """The values under :meth:`columns`: three scalars, then the pairs flattened."""
+        t, q, v, *pairs = self
+        out = [t, q, v]
+        for pair in pairs:
+            out += pair
         return out
 
 
@@ -94,6 +93,7 @@ SNAPSHOT_UNITS = {
     "musculotendon_length": "m", "tendon_force": "N", "moment_arm": "m",
 }
 _PAIRS = frozenset(Snapshot._fields[3:])
+_new_snapshot = tuple.__new__  # Snapshot from a tuple of its fields in order, without the keywords
 
 
 class ArmSim:
@@ -109,6 +109,10 @@ class ArmSim:
         self.dt = CONTROL_PERIOD_S  # one step() call
         # views into MjData stay valid for its lifetime; fetching them per step costs more
         self._ctrl, self._qpos, self._ten = self.data.ctrl, self.data.qpos, self.data.ten_length
+        self._qvel, self._ten_j = self.data.qvel, self.data.ten_J
+        self._q_id, self._dof_id = self.index.qpos, self.index.dof
+        lo, hi = self.index.range_rad
+        self._q_min, self._q_max = lo - RANGE_MARGIN_RAD, hi + RANGE_MARGIN_RAD  # past these: diverged
         self.diverged = False
         self.message = ""
         self.configure(values or P.defaults())
@@ -216,9 +220,9 @@ class ArmSim:
         check = lf + le + ef[0] + ee[0] + ef[1] + ee[1]
         if check - check != 0.0:  # NaN or infinity somewhere in the muscle state
             return self._diverge(f"non-finite muscle state at t={data.time:.3f} s")
-        q = self._qpos[self.index.qpos]
-        lo, hi = self.index.range_rad
-        if q < lo - RANGE_MARGIN_RAD or q > hi + RANGE_MARGIN_RAD:
+        q = self._qpos[self._q_id]
+        if q < self._q_min or q > self._q_max:
+            lo, hi = self.index.range_rad
             return self._diverge(
                 f"elbow at {math.degrees(q):.1f} deg left its range "
                 f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] at t={data.time:.3f} s"
@@ -244,22 +248,25 @@ class ArmSim:
         return moment_arms(self.data, self.index)
 
     def snapshot(self) -> Snapshot:
+        """The arm now. Built after every 1 ms step (the controllers read it), hence positional
+        fields and MjData read through the views held since ``__init__``."""
         mf, me = self.muscles
         ef, ee = self._eval_f, self._eval_e
-        lmt = self._lmt()
-        return Snapshot(
-            time=self.time,
-            angle=self.angle,
-            velocity=float(self.data.qvel[self.index.dof]),
-            excitation=(self.u[0], self.u[1]),
-            activation=(self.act[0], self.act[1]),
-            fiber_length=(self.lm[0], self.lm[1]),
-            fiber_length_norm=(self.lm[0] / mf.l0, self.lm[1] / me.l0),
-            fiber_velocity=(ef[1], ee[1]),
-            fiber_velocity_norm=(ef[1] / mf.vmax_ms, ee[1] / me.vmax_ms),
-            pennation=(ef[2], ee[2]),
-            tendon_length=(ef[3], ee[3]),
-            musculotendon_length=lmt,
-            tendon_force=(ef[0], ee[0]),
-            moment_arm=self.moment_arms(),
-        )
+        lm_f, lm_e = self.lm
+        tl, (tf, te) = self._ten, self._tendon_ids
+        return _new_snapshot(Snapshot, (
+            self.data.time,
+            float(self._qpos[self._q_id]),
+            float(self._qvel[self._dof_id]),
+            tuple(self.u),
+            tuple(self.act),
+            (lm_f, lm_e),
+            (lm_f / mf.l0, lm_e / me.l0),
+            (ef[1], ee[1]),
+            (ef[1] / mf.vmax_ms, ee[1] / me.vmax_ms),
+            (ef[2], ee[2]),
+            (ef[3], ee[3]),
+            (float(tl[tf]), float(tl[te])),
+            (ef[0], ee[0]),
+            moment_arms_of(self._ten_j, self.index.ten_j_entries),
+        ))

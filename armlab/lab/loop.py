@@ -464,41 +464,56 @@ class LabLoop:
 
     def _advance(self, n: int) -> None:
         """Up to ``n`` physics steps; stops early if the arm diverges or the controller fails."""
-        # nothing below changes during the steps: held in locals (an MjData attribute builds a view)
+        # The hot path of every session (a sandbox server runs dozens through it): what cannot
+        # change during the steps is held in locals — commands wait in the queue until the steps
+        # are done, and an MjData attribute builds a new view on every read.
         sim, ctrl, dof = self.sim, self._ctrl, self.sim.index.dof
+        step, snapshot, compute = sim.step, sim.snapshot, ctrl.compute
         qfrc = sim.data.qfrc_applied
         program, program_t0, slider_deg = self._program, self._program_t0, self._values["target_deg"]
+        if n > 0 and program.constant and slider_deg != self._target:  # the same at every step
+            self._retarget(slider_deg, self._snap)
+        timed_target = not program.constant
         torque, pulse_end = self._pulse
+        drag_rad = self._drag_rad
+        every, run, first = self.record_every, self._run_steps, self._run_steps
         snap = self._snap
-        for _ in range(n):
-            t = snap.time
-            target = program.target_at(t - program_t0, slider_deg)
-            if target != self._target:
-                self._retarget(target, snap)
-            applied = torque if t < pulse_end else 0.0
-            if self._drag_rad is not None:
-                pull = DRAG_STIFFNESS * (self._drag_rad - snap.angle) - DRAG_DAMPING * snap.velocity
-                applied += max(-DRAG_MAX_NM, min(DRAG_MAX_NM, pull))
-            qfrc[dof] = self._torque = applied
-            try:
-                u = ctrl.compute(snap)
-            except Exception as exc:
-                self._fail("Controller failed", f"{self._controller_name}: {type(exc).__name__}: {exc}", exc)
-                return
-            if not sim.step(u[0], u[1]):
-                failed = sim.snapshot()
-                if failed.time > snap.time:  # the state that failed, not one MuJoCo reset to t = 0
-                    self._snap = failed
-                    self._record(failed)
-                self._set_playing(False, reason=sim.message)
-                self._events.put(LabEvent("error", "The arm diverged — press Reset",
-                                          f"{sim.message}. The run is paused."))
-                return
-            snap = self._snap = sim.snapshot()
-            self._steps += 1
-            self._run_steps += 1
-            if self._run_steps % self.record_every == 0:  # rows on a 10 ms grid from the reset
-                self._record(snap)
+        failure = None
+        try:
+            for _ in range(n):
+                t = snap.time
+                if timed_target:
+                    target = program.target_at(t - program_t0, slider_deg)
+                    if target != self._target:
+                        self._retarget(target, snap)
+                applied = torque if t < pulse_end else 0.0
+                if drag_rad is not None:
+                    pull = DRAG_STIFFNESS * (drag_rad - snap.angle) - DRAG_DAMPING * snap.velocity
+                    applied += max(-DRAG_MAX_NM, min(DRAG_MAX_NM, pull))
+                qfrc[dof] = self._torque = applied
+                try:
+                    u = compute(snap)
+                except Exception as exc:
+                    failure = exc
+                    break
+                if not step(u[0], u[1]):
+                    failed = snapshot()
+                    if failed.time > snap.time:  # the state that failed, not one MuJoCo reset to t = 0
+                        self._snap = failed
+                        self._record(failed)
+                    self._set_playing(False, reason=sim.message)
+                    self._events.put(LabEvent("error", "The arm diverged — press Reset",
+                                              f"{sim.message}. The run is paused."))
+                    break
+                snap = self._snap = snapshot()
+                run += 1
+                if run % every == 0:  # rows on a 10 ms grid from the reset
+                    self._record(snap)
+        finally:  # counted once per call, not per step
+            self._steps += run - first
+            self._run_steps = run
+        if failure is not None:
+            self._fail("Controller failed", f"{self._controller_name}: {type(failure).__name__}: {failure}", failure)
 
     def _record(self, snap: Snapshot) -> None:
         sig = self._ctrl.signals() if self._signal_names else {}

@@ -28,6 +28,11 @@ class TargetProgram:
         if not (self.period_s > 0 and math.isfinite(self.period_s)):
             raise ValueError(f"program period must be a positive number of seconds, got {self.period_s}")
 
+    @property
+    def constant(self) -> bool:
+        """Whether the target is the slider's angle at every time (the loop then reads it once)."""
+        return self.kind == "hold"
+
     def target_at(self, t_s: float, target_deg: float) -> float:
         """The target (deg) at ``t_s`` seconds since the program started."""
         if self.kind == "hold":
