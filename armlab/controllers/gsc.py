@@ -131,6 +131,10 @@ class GainScheduledPid:
 
     def __init__(self, schedule: Schedule, feedforward: float):
         self.schedule = schedule
+        # (G·Kp, G·Ki, G·Kd) per band: each term's leading product, formed once (the same floats
+        # as G·K·e evaluated left to right every step)
+        self.band_gains = tuple((schedule.global_gain * g.kp, schedule.global_gain * g.ki,
+                                 schedule.global_gain * g.kd) for g in schedule.gains)
         self.gate = PidGate(schedule)
         self.set_feedforward(feedforward)
         self.reset()
@@ -154,13 +158,14 @@ class GainScheduledPid:
         if not self.gate.open:
             self.band, self.p, self.d, self.output = 0, 0.0, 0.0, 0.0
             return 0.0
-        self.band = s.band(abs(math.degrees(error_rad)))
-        g = s.gains[self.band - 1]
-        e_u = error_rad * s.error_units_per_rad
-        self.p = s.global_gain * g.kp * e_u
-        self.d = s.global_gain * g.kd * error_rate * s.error_units_per_rad
+        self.band = band = s.band(abs(math.degrees(error_rad)))
+        gkp, gki, gkd = self.band_gains[band - 1]
+        units = s.error_units_per_rad
+        e_u = error_rad * units
+        self.p = gkp * e_u
+        self.d = gkd * error_rate * units
         lo, hi = self.i_bounds
-        self.integral = min(hi, max(lo, self.integral + s.global_gain * g.ki * e_u * dt))
+        self.integral = min(hi, max(lo, self.integral + gki * e_u * dt))
         self.output = self.p + self.integral + self.d
         return self.output
 
