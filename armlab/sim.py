@@ -107,9 +107,12 @@ class ArmSim:
         self.data = mujoco.MjData(self.model)
         self.physics_dt = float(self.model.opt.timestep)
         self.dt = CONTROL_PERIOD_S  # one step() call
-        # views into MjData stay valid for its lifetime; fetching them per step costs more
-        self._ctrl, self._qpos, self._ten = self.data.ctrl, self.data.qpos, self.data.ten_length
-        self._qvel, self._ten_j = self.data.qvel, self.data.ten_J
+        # Views into MjData stay valid for its lifetime; fetching them per step costs more. Held
+        # as memoryviews: an item is read as a Python float (written from one) at about a third
+        # of numpy's cost per item, and the hot path reads or writes eleven a step.
+        d = self.data
+        self._ctrl, self._qpos, self._qvel, self._ten, self._ten_j = (
+            memoryview(a) for a in (d.ctrl, d.qpos, d.qvel, d.ten_length, d.ten_J))
         self._q_id, self._dof_id = self.index.qpos, self.index.dof
         lo, hi = self.index.range_rad
         self._q_min, self._q_max = lo - RANGE_MARGIN_RAD, hi + RANGE_MARGIN_RAD  # past these: diverged
@@ -205,7 +208,7 @@ class ArmSim:
             return self._diverge(f"MuJoCo found a non-finite or huge state at t={t_before:.3f} s and reset it")
         mf, me = self.muscles
         act, lm = self.act, self.lm
-        new_f, new_e = float(ten[tf]), float(ten[te])
+        new_f, new_e = ten[tf], ten[te]
         try:
             af = advance_activation(u_f, act[0], mf.tau_act, mf.tau_deact, dt)
             ae = advance_activation(u_e, act[1], me.tau_act, me.tau_deact, dt)
@@ -256,8 +259,8 @@ class ArmSim:
         tl, (tf, te) = self._ten, self._tendon_ids
         return _new_snapshot(Snapshot, (
             self.data.time,
-            float(self._qpos[self._q_id]),
-            float(self._qvel[self._dof_id]),
+            self._qpos[self._q_id],
+            self._qvel[self._dof_id],
             tuple(self.u),
             tuple(self.act),
             (lm_f, lm_e),
@@ -266,7 +269,7 @@ class ArmSim:
             (ef[1] / mf.vmax_ms, ee[1] / me.vmax_ms),
             (ef[2], ee[2]),
             (ef[3], ee[3]),
-            (float(tl[tf]), float(tl[te])),
+            (tl[tf], tl[te]),
             (ef[0], ee[0]),
             moment_arms_of(self._ten_j, self.index.ten_j_entries),
         ))

@@ -469,7 +469,7 @@ class LabLoop:
         # are done, and an MjData attribute builds a new view on every read.
         sim, ctrl, dof = self.sim, self._ctrl, self.sim.index.dof
         step, snapshot, compute = sim.step, sim.snapshot, ctrl.compute
-        qfrc = sim.data.qfrc_applied
+        qfrc = memoryview(sim.data.qfrc_applied)  # a float item written cheaper than numpy's
         program, program_t0, slider_deg = self._program, self._program_t0, self._values["target_deg"]
         if n > 0 and program.constant and slider_deg != self._target:  # the same at every step
             self._retarget(slider_deg, self._snap)
