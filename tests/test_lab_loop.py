@@ -357,14 +357,15 @@ def test_a_run_copied_while_the_controller_changes_is_of_one_run():
         loop.stop()
 
 
-@pytest.mark.parametrize("controller", ["constant", "epc", "fepc", "epc-gsc", "fepc-gsc", "fepc-then-gsc"])
+@pytest.mark.parametrize("controller", sorted(CONTROLLERS))
 def test_lab_stepping_is_the_headless_trial_row_by_row(controller):
     """The lab's loop steps the arm exactly as ``armlab run`` does: the same rows, bit for bit,
     however its steps are cut into turns (the pacing hands it uneven chunks)."""
-    values = P.resolve({"target_deg": 60.0, "initial_deg": 10.0})
-    steps = 1500
+    # a payload EPC is not told about: the GSC family's PID engages and works in its bands
+    values = P.resolve({"target_deg": 60.0, "initial_deg": 10.0, "model_error.payload_kg": 0.5})
+    steps = 3000
     loop = LabLoop(values, controller=controller)
-    for n in (1, 9, 10, 333, 17, steps - 370):  # 1500 steps in all
+    for n in (1, 9, 10, 333, 17, steps - 370):
         loop._advance(n)
     assert loop.sim.time == pytest.approx(steps * loop.dt)
     columns, rows = loop.record.table()
@@ -373,3 +374,6 @@ def test_lab_stepping_is_the_headless_trial_row_by_row(controller):
     assert len(rows) == len(trial.data) == steps // loop.record_every + 1
     assert np.array_equal(rows[:, keep], trial.data, equal_nan=True)
     assert np.all(rows[:, columns.index("lab.target_deg")] == 60.0)
+    if "ctrl.gate_open" in columns:  # the comparison covered the PID acting, not only EPC
+        assert rows[:, columns.index("ctrl.gate_open")].any()
+        assert rows[:, columns.index("ctrl.band")].max() >= 2

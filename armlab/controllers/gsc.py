@@ -117,6 +117,9 @@ class PidGate:
         self.open = self.mode == UNGATED
 
     def update(self, error_rad: float, velocity: float, time: float) -> bool:
+        if self.open and self.mode == SETTLE:
+            # engaged until rearm(), which also restarts the detector: nothing reads it before
+            return True
         still = self.still.update(velocity, time)
         near = abs(math.degrees(error_rad)) <= self.gate_deg
         if self.mode == ERROR_ONLY:
