@@ -19,7 +19,7 @@ from armlab.controllers import CONTROLLERS
 from armlab.controllers.base import Controller
 from armlab.lab import exchange
 from armlab.lab.app import LabApp
-from armlab.lab.loop import LabLoop
+from armlab.lab.loop import LabLoop, LabStatus
 from armlab.sim import Snapshot
 from armlab.trial import run_trial
 from waiting import until as _wait
@@ -377,3 +377,17 @@ def test_lab_stepping_is_the_headless_trial_row_by_row(controller):
     if "ctrl.gate_open" in columns:  # the comparison covered the PID acting, not only EPC
         assert rows[:, columns.index("ctrl.gate_open")].any()
         assert rows[:, columns.index("ctrl.band")].max() >= 2
+
+
+def test_a_published_status_is_a_whole_frozen_lab_status():
+    """The loop builds its status without LabStatus's __init__: still every field, still frozen."""
+    import dataclasses
+
+    loop = LabLoop(controller="epc-gsc")
+    loop._advance(20)
+    loop._publish()
+    s = loop.status()
+    assert LabStatus(**vars(s)) == s and set(vars(s)) == {f.name for f in dataclasses.fields(LabStatus)}
+    assert s.steps == 20 and s.snapshot.time == pytest.approx(0.02)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.steps = 0

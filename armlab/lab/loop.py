@@ -80,6 +80,14 @@ class LabStatus:
     run: int = 0  # the record's generation: increases with every new run
 
 
+def _new_status(**fields) -> LabStatus:
+    """``LabStatus(**fields)``, every field given, without the frozen ``__init__``'s
+    ``object.__setattr__`` per field: half the cost of a publish, once per turn of every session."""
+    status = object.__new__(LabStatus)
+    status.__dict__.update(fields)
+    return status
+
+
 @dataclass(frozen=True)
 class RunCopy:
     """The current run read as one: its rows and the setting and metrics that belong to them."""
@@ -522,7 +530,7 @@ class LabLoop:
 
     def _publish(self) -> None:
         self._version += 1
-        self._status = LabStatus(
+        self._status = _new_status(
             snapshot=self._snap, target_deg=self._target, values=self._values,
             controller=self._controller_name, playing=self._playing, speed=self._speed,
             paused_reason=self._paused_reason, diverged=self.sim.diverged,
