@@ -59,6 +59,14 @@ def test_snapshot_has_everything_a_plot_needs():
         assert snap.tendon_length[i] + proj == pytest.approx(snap.musculotendon_length[i], abs=1e-12)
     assert len(snap.row()) == len(Snapshot.columns()) == len(Snapshot.units())
     assert "activation.flexor" in Snapshot.columns() and "tendon_force.extensor" in Snapshot.columns()
+    # built positionally from held views: each field is what MjData and the muscles hold now
+    d, ix = s.data, s.index
+    assert (snap.time, snap.angle, snap.velocity) == (d.time, d.qpos[ix.qpos], d.qvel[ix.dof])
+    assert snap.musculotendon_length == tuple(d.ten_length[list(ix.tendons)])
+    assert snap.activation == tuple(s.act) and snap.fiber_length == tuple(s.lm)
+    assert snap.tendon_force == (s._eval_f.tendon_force, s._eval_e.tendon_force)
+    assert snap.moment_arm == s.moment_arms()
+    assert all(type(x) is float for x in snap.row())  # no numpy scalars in the hot path's values
 
 
 def test_tendon_force_drives_the_joint():
