@@ -29,6 +29,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ..controllers import CONTROLLERS as ALL_CONTROLLERS
+
 CONTROLLERS = ("constant", "epc", "fepc", "epc-gsc")  # epc-gsc is what `armlab serve` starts with
 THIS_TREE = Path(__file__).resolve().parents[2]
 
@@ -146,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m armlab.harness.loop_bench", description=__doc__.split("\n")[0])
     ap.add_argument("--against", type=Path, action="append", default=[],
                     help="another armlab source tree to time beside this one (repeatable)")
-    ap.add_argument("--controller", action="append", help=f"default: {' '.join(CONTROLLERS)}")
+    ap.add_argument("--controller", action="append", choices=sorted(ALL_CONTROLLERS),
+                    help=f"repeatable; default: {' '.join(CONTROLLERS)}")
     ap.add_argument("--program", default="hold", choices=("hold", "steps", "sine"))
     ap.add_argument("--steps", type=int, default=10000, help="steps per timed block (default 10000 = 10 s)")
     ap.add_argument("--rounds", type=int, default=5)
