@@ -19,7 +19,7 @@ from armlab.controllers import CONTROLLERS
 from armlab.controllers.base import Controller
 from armlab.lab import exchange
 from armlab.lab.app import LabApp
-from armlab.lab.loop import LabLoop
+from armlab.lab.loop import LabLoop, LabStatus
 from armlab.sim import Snapshot
 from armlab.trial import run_trial
 from waiting import until as _wait
@@ -355,3 +355,39 @@ def test_a_run_copied_while_the_controller_changes_is_of_one_run():
         assert len(seen) >= 2, "the controller never changed while copying"
     finally:
         loop.stop()
+
+
+@pytest.mark.parametrize("controller", sorted(CONTROLLERS))
+def test_lab_stepping_is_the_headless_trial_row_by_row(controller):
+    """The lab's loop steps the arm exactly as ``armlab run`` does: the same rows, bit for bit,
+    however its steps are cut into turns (the pacing hands it uneven chunks)."""
+    # a payload EPC is not told about: the GSC family's PID engages and works in its bands
+    values = P.resolve({"target_deg": 60.0, "initial_deg": 10.0, "model_error.payload_kg": 0.5})
+    steps = 3000
+    loop = LabLoop(values, controller=controller)
+    for n in (1, 9, 10, 333, 17, steps - 370):
+        loop._advance(n)
+    assert loop.sim.time == pytest.approx(steps * loop.dt)
+    columns, rows = loop.record.table()
+    trial = run_trial(values, controller, steps * loop.dt, record_every=loop.record_every)
+    keep = [columns.index(c) for c in trial.columns]
+    assert len(rows) == len(trial.data) == steps // loop.record_every + 1
+    assert np.array_equal(rows[:, keep], trial.data, equal_nan=True)
+    assert np.all(rows[:, columns.index("lab.target_deg")] == 60.0)
+    if "ctrl.gate_open" in columns:  # the comparison covered the PID acting, not only EPC
+        assert rows[:, columns.index("ctrl.gate_open")].any()
+        assert rows[:, columns.index("ctrl.band")].max() >= 2
+
+
+def test_a_published_status_is_a_whole_frozen_lab_status():
+    """The loop builds its status without LabStatus's __init__: still every field, still frozen."""
+    import dataclasses
+
+    loop = LabLoop(controller="epc-gsc")
+    loop._advance(20)
+    loop._publish()
+    s = loop.status()
+    assert LabStatus(**vars(s)) == s and set(vars(s)) == {f.name for f in dataclasses.fields(LabStatus)}
+    assert s.steps == 20 and s.snapshot.time == pytest.approx(0.02)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.steps = 0
