@@ -1,4 +1,5 @@
-"""A Dask cluster behind a sweep: connect within a bounded time, and watch it while chunks run.
+"""A Dask cluster behind a sweep or a tune: connect within a bounded time, and watch it while
+chunks run (:func:`dask_executor` does both, for either command).
 
 Nothing here waits forever: a wrong address fails at once, a port where no scheduler answers
 fails after ``connect_timeout_s``, and a running sweep gives up (:class:`ClusterLost`) when the
@@ -13,6 +14,9 @@ import logging
 import socket
 import threading
 import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Iterator
 
 from . import params as P
 
@@ -152,3 +156,28 @@ class ClusterWatch:
         if now - self._empty_since >= self.worker_timeout_s:
             raise ClusterLost(f"no Dask worker left on {self.address} for {self.worker_timeout_s:g} s "
                               "(--worker-timeout)")
+
+
+@dataclass(frozen=True)
+class DaskRun:
+    """What :func:`dask_executor` yields: an Executor on the cluster, its watch, and the worker
+    threads connected when it started (chunks are sized by these, not by this machine)."""
+
+    executor: object  # distributed's ClientExecutor: a concurrent.futures.Executor
+    watch: ClusterWatch
+    threads: int
+
+
+@contextmanager
+def dask_executor(address: str, connect_timeout_s: float = CONNECT_TIMEOUT_S,
+                  worker_timeout_s: float = WORKER_TIMEOUT_S) -> Iterator[DaskRun]:
+    """Connect (ParamError in one line), wait for a worker (ClusterLost), yield a
+    :class:`DaskRun`; the client closes on the way out, within 5 s even if the scheduler is gone.
+    Callers call ``watch.check()`` while they wait for chunks, so that a lost cluster ends them."""
+    client = connect(address, connect_timeout_s)
+    try:
+        watch = ClusterWatch(client, address, connect_timeout_s, worker_timeout_s)
+        threads = watch.threads()
+        yield DaskRun(client.get_executor(pure=False), watch, threads)
+    finally:
+        client.close(timeout=5)

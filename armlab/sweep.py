@@ -19,13 +19,14 @@ import time
 import threading
 from concurrent.futures import FIRST_COMPLETED, Executor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import params as P
-from .cluster import CONNECT_TIMEOUT_S, WORKER_TIMEOUT_S, ClusterLost, ClusterWatch, connect
+from .cluster import CONNECT_TIMEOUT_S, WORKER_TIMEOUT_S, ClusterLost, dask_executor
 from .lifeline import process_pool, terminate_workers
 from .progress import add_progress_flag, progress_bar
 from .sweep_file import METRIC_COLUMNS, RESULT_COLUMNS, plot_results, point_key, points_done, rows_in
@@ -177,18 +178,14 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
                                f"{'; no ' + setup_path.name if before is None else ''}); start a new --out")
         done, repaired = points_done(out, header, names)
     todo = [p for p in points if point_key(p) not in done]
-    client = watch = None
+    cluster = ExitStack()  # the Dask client, closed when the sweep ends
+    watch = None
     if dask_address:
-        client = connect(dask_address, connect_timeout_s)
-        watch = ClusterWatch(client, dask_address, connect_timeout_s, worker_timeout_s)
-        try:
-            workers = watch.threads()  # chunks sized by the cluster, not by this machine
-        except BaseException:
-            client.close(timeout=5)
-            raise
+        dask = cluster.enter_context(dask_executor(dask_address, connect_timeout_s, worker_timeout_s))
+        watch, workers = dask.watch, dask.threads  # chunks sized by the cluster, not by this machine
 
         def make_executor():
-            return client.get_executor(pure=False)
+            return dask.executor
     else:
         workers = workers or os.cpu_count() or 1
 
@@ -256,14 +253,13 @@ def run_sweep(controller: str, axes: list[Axis], base: dict[str, float], duratio
                     executor = make_executor()
         ok = True
     except BaseException:
-        if client is None:  # don't let a cancelled or interrupted sweep wait for running chunks
+        if watch is None:  # don't let a cancelled or interrupted sweep wait for running chunks
             terminate_workers(executor)
         raise
     finally:
         _shutdown(executor, wait=ok)  # after a failure, waiting could be forever (a dead scheduler)
         fh.close()
-        if client is not None:
-            client.close(timeout=5)
+        cluster.close()
     lost = sorted(watch.lost) if watch else []
     return {"trials": len(points), "ran": len(todo), "skipped": len(points) - len(todo),
             "failed": failed, "repaired_rows": repaired, "wall_s": time.perf_counter() - t0,

@@ -33,11 +33,12 @@ import time
 from concurrent.futures import FIRST_COMPLETED, Executor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Mapping
+from typing import Callable, Iterator, Mapping, NamedTuple
 
 import numpy as np
 
 from . import params as P
+from .cluster import CONNECT_TIMEOUT_S, WORKER_TIMEOUT_S, ClusterLost, ClusterWatch
 from .controllers import CONTROLLERS, PLANT_GROUPS, in_plant_groups
 from .metrics import KEYS
 from .sweep import MAX_CHUNK, METRIC_COLUMNS, Axis, grid_points, run_chunk
@@ -50,6 +51,17 @@ WORST_TIE_BREAK = 1e-6  # weight of the mean in a worst- objective's score
 MIN_POPULATION = 5  # scipy's smallest population
 POPULATION_PER_PARAM = 15  # scipy's default popsize
 MIN_GENERATIONS = 10  # a small budget shrinks the population before the generations
+POLL_S = 0.2  # how often a running generation looks at its cancel flag and its cluster
+WORLD_GROUPS = ("model_error",)  # what the controller is not told: a scenario, never a gain
+
+
+def gains(controller: str) -> tuple[str, ...]:
+    """The parameters a tune of ``controller`` may choose from: those of its own groups, not the
+    plant's (``in_plant_groups``, the rule the Sweep tab follows), not the model error it is
+    not told of (a scenario), and no choices (an index is not a range to search)."""
+    groups = getattr(CONTROLLERS.get(controller), "groups", ())
+    return tuple(p.name for p in P.PARAMS if p.group in groups and not in_plant_groups(p.group)
+                 and p.group not in WORLD_GROUPS and not p.choices)
 
 
 @dataclass(frozen=True)
@@ -248,10 +260,16 @@ class TuneResult:
     planned: int  # population × (generations + 1) ≤ budget
     population: int
     generations: int  # generations run after the initial population
-    stopped: str  # "budget", "converged" (scipy's tolerance), "cancelled"
+    stopped: str  # "budget", "converged" (scipy's tolerance), "cancelled", "interrupted", "cluster lost"
     seed: int
     wall_s: float
     start: TrialRecord | None = None  # the start values, when inside the bounds (the first trial)
+    reason: str = ""  # why it stopped early: the ClusterLost message
+
+    @property
+    def complete(self) -> bool:
+        """Whether the search ran to its end (budget or scipy's tolerance), not stopped early."""
+        return self.stopped in ("budget", "converged")
 
 
 class Cancelled(Exception):
@@ -280,11 +298,14 @@ def _metrics(cells: list) -> dict:
 
 def evaluate(problem: TuneProblem, candidates: list[tuple[float, ...]], executor: Executor | None = None,
              chunks: int = 1, cancel: Callable[[], bool] | None = None,
-             on_done: Callable[[int], None] | None = None) -> list[list[dict]]:
+             on_done: Callable[[int], None] | None = None,
+             watch: ClusterWatch | None = None) -> list[list[dict]]:
     """Metrics (one dict per scenario point) of each candidate (values of ``problem.names``).
 
     Candidates × scenarios arms run in ``chunks`` batches (fewer arms than ``MAX_CHUNK`` each),
     on ``executor`` or, without one, here. ``on_done(n)`` is told of each n candidates finished.
+    With ``watch`` (a Dask executor's), a cluster that goes away raises ClusterLost in bounded
+    time; chunks its scheduler dropped run again if it comes back first.
     """
     scen = problem.scenario_points()
     names = problem.names + problem.scenario_names
@@ -309,11 +330,31 @@ def evaluate(problem: TuneProblem, candidates: list[tuple[float, ...]], executor
     else:
         futures = {executor.submit(run_chunk, *job): i for i, job in enumerate(jobs)}
         pending = set(futures)
+        dropped: list[int] = []  # chunks a departed scheduler cancelled
         try:
-            while pending:
-                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            while pending or dropped:
+                if dropped and watch.scheduler_up():  # it came back: run them again
+                    for i in dropped:
+                        fut = executor.submit(run_chunk, *jobs[i])
+                        futures[fut] = i
+                        pending.add(fut)
+                    dropped.clear()
+                if pending:
+                    done, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                else:
+                    done = set()
+                    time.sleep(POLL_S)
                 for fut in done:
-                    take(futures[fut], fut.result())
+                    try:
+                        rows = fut.result()
+                    except Exception:
+                        if watch is None or watch.scheduler_up():
+                            raise  # the chunk itself failed
+                        dropped.append(futures[fut])
+                        continue
+                    take(futures[fut], rows)
+                if watch is not None:
+                    watch.check()
                 if cancel and cancel():
                     raise Cancelled
         finally:
@@ -325,13 +366,16 @@ def evaluate(problem: TuneProblem, candidates: list[tuple[float, ...]], executor
 
 def optimise(problem: TuneProblem, budget: int, seed: int = 0, executor: Executor | None = None,
              chunks: int = 1, progress: Callable[[int, int, TrialRecord | None], None] | None = None,
-             cancel: Callable[[], bool] | None = None) -> TuneResult:
+             cancel: Callable[[], bool] | None = None, watch: ClusterWatch | None = None) -> TuneResult:
     """Differential evolution of ``problem.bounds`` for at most ``budget`` trials.
 
     ``progress(done, planned, best)`` after each finished chunk (best: None in the first
-    generation, until it has finished); ``cancel()`` True stops at the
-    next chunk and returns the best so far (``stopped="cancelled"``). The start values, when
-    inside the bounds, are the first candidate, so the best scores at most the start's score.
+    generation, until it has finished); ``cancel()`` True stops within ``POLL_S`` (at the next
+    chunk without an executor) and returns the best so far (``stopped="cancelled"``); so do
+    Ctrl-C (``"interrupted"``) and, with ``watch``, a Dask cluster that goes away (``"cluster
+    lost"``, its message in ``reason``). Stopped before the first generation finished, it
+    raises instead (Cancelled, KeyboardInterrupt, ClusterLost). The start values, when inside
+    the bounds, are the first candidate, so the best scores at most the start's score.
     The same problem, budget, seed and ``chunks`` give the same result.
     """
     from scipy.optimize import differential_evolution
@@ -363,7 +407,7 @@ def optimise(problem: TuneProblem, budget: int, seed: int = 0, executor: Executo
             if progress:
                 progress(len(history) + done[0], planned, best[0] if best else None)
 
-        metrics = evaluate(problem, candidates, executor, chunks, cancel, on_done)
+        metrics = evaluate(problem, candidates, executor, chunks, cancel, on_done, watch)
         scores = []
         for x, m in zip(candidates, metrics):
             rec = TrialRecord(len(history), gen, dict(zip(problem.names, x)), m, problem.score(m))
@@ -375,20 +419,23 @@ def optimise(problem: TuneProblem, budget: int, seed: int = 0, executor: Executo
             progress(len(history), planned, best[0])
         return np.array(scores)
 
-    stopped = "budget"
+    stopped, reason = "budget", ""
     try:
         res = differential_evolution(
             generation, list(zip(lo, hi)), maxiter=generations, init=init, rng=seed, polish=False,
             updating="deferred", vectorized=True, x0=start if inside else None)
         if res.nit < generations:
             stopped = "converged"
-    except Cancelled:
-        stopped = "cancelled"
+    except (Cancelled, KeyboardInterrupt, ClusterLost) as exc:
+        if not history:
+            raise
+        stopped = {Cancelled: "cancelled", KeyboardInterrupt: "interrupted"}.get(type(exc), "cluster lost")
+        reason = str(exc) if isinstance(exc, ClusterLost) else ""
     if not history:
         raise Cancelled("cancelled before the first trial finished")
     return TuneResult(problem, best[0], history, budget, planned, population,
                       history[-1].generation, stopped, seed, time.perf_counter() - t0,
-                      history[0] if inside else None)
+                      history[0] if inside else None, reason)
 
 
 @dataclass(frozen=True)
@@ -414,26 +461,42 @@ def run_scenarios(problem: TuneProblem, tuned: Mapping[str, float]) -> list[Scen
     return out
 
 
-@contextmanager
-def open_executor(workers: int = 1, dask_address: str | None = None) -> Iterator[tuple[Executor | None, int]]:
-    """(executor, chunks per generation): a Dask cluster (a chunk per worker thread),
-    ``workers`` local processes, or none (in this process) for one worker."""
-    if dask_address:
-        from .cluster import ClusterWatch, connect
+class Workers(NamedTuple):
+    """Where the trials run: ``executor`` (None: in this process), chunks per generation, and
+    the cluster's watch with ``--dask`` (None otherwise)."""
 
-        client = connect(dask_address)  # ParamError in one line, within the connect timeout
-        try:
-            yield client.get_executor(), ClusterWatch(client, dask_address).threads()
-        finally:
-            client.close()
+    executor: Executor | None
+    chunks: int
+    watch: ClusterWatch | None = None
+
+    def abandon(self) -> None:
+        """Kill local workers now, so that leaving does not wait for the chunks they run (a
+        Dask cluster drops a closed client's tasks itself)."""
+        if self.executor is not None and self.watch is None:
+            from .lifeline import terminate_workers
+
+            terminate_workers(self.executor)
+
+
+@contextmanager
+def open_executor(workers: int = 1, dask_address: str | None = None,
+                  connect_timeout_s: float = CONNECT_TIMEOUT_S,
+                  worker_timeout_s: float = WORKER_TIMEOUT_S) -> Iterator[Workers]:
+    """:class:`Workers` on a Dask cluster (a chunk per worker thread), ``workers`` local
+    processes, or none (in this process) for one worker."""
+    if dask_address:
+        from .cluster import dask_executor
+
+        with dask_executor(dask_address, connect_timeout_s, worker_timeout_s) as dask:
+            yield Workers(dask.executor, dask.threads, dask.watch)
     elif workers <= 1:
-        yield None, 1
+        yield Workers(None, 1)
     else:
         from .lifeline import process_pool, terminate_workers
 
         executor = process_pool(workers)
         try:
-            yield executor, workers
+            yield Workers(executor, workers)
         except BaseException:
             terminate_workers(executor)  # a cancelled or failed tune does not wait for a chunk
             raise

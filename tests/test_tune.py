@@ -184,7 +184,7 @@ def test_cancel_stops_early_with_the_best_so_far():
 def test_local_processes_score_as_this_process_does():
     problem = _problem(duration_s=0.5)
     here = optimise(problem, 10, seed=2, chunks=2)
-    with open_executor(2) as (executor, chunks):
+    with open_executor(2) as (executor, chunks, _):
         assert chunks == 2
         there = optimise(problem, 10, seed=2, executor=executor, chunks=chunks)
     assert [r.score for r in here.history] == [r.score for r in there.history]
@@ -196,9 +196,9 @@ def test_a_dask_cluster_scores_as_this_process_does():
     here = optimise(problem, 10, seed=2, chunks=2)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None) as cluster:
-        with open_executor(dask_address=cluster.scheduler_address) as (executor, chunks):
+        with open_executor(dask_address=cluster.scheduler_address) as (executor, chunks, watch):
             assert chunks == 2  # one chunk per worker of the cluster
-            there = optimise(problem, 10, seed=2, executor=executor, chunks=chunks)
+            there = optimise(problem, 10, seed=2, executor=executor, chunks=chunks, watch=watch)
     assert [r.score for r in here.history] == [r.score for r in there.history]
 
 
