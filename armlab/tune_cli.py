@@ -230,13 +230,25 @@ def _check_args(args) -> None:
             raise P.ParamError(f"{flag} must be a positive number of seconds, got {v}")
 
 
-def estimate_text(args, problem: TuneProblem, trials: int, workers: int) -> str:
-    """'about 8 min on 2 local workers (0.61 s per trial of 6 scenarios, measured)'."""
-    from .sweep import duration_text, estimate
+def estimate_text(args, problem: TuneProblem, population: int, trials: int, workers: int) -> str:
+    """'about 8 min on 2 local workers (0.61 s per trial of 6 scenarios, measured)': one
+    generation's batch (population × scenarios arms, as the search runs them) timed briefly."""
+    import numpy as np
+
+    from .sweep import MAX_CHUNK, Axis, duration_text, estimate
 
     n = len(problem.scenario_points())
-    per_trial = n * estimate(problem.controller, list(problem.scenarios), dict(problem.base),
-                             problem.duration_s, problem.model_path)
+    first = problem.bounds[0]
+    spread = Axis(first.name, tuple(float(x) for x in np.linspace(first.lo, first.hi, population)))
+
+    def timed(sim_s: float) -> float:  # wall s per arm of the batch for sim_s simulated seconds
+        return estimate(problem.controller, [spread, *problem.scenarios], dict(problem.base), sim_s,
+                        problem.model_path, sample=min(MAX_CHUNK, population * n), sample_s=sim_s)
+
+    timed(0.05)  # imports and first-call costs out of the way
+    short, long = timed(0.5), timed(2.0)  # a setup cost plus a cost per simulated second
+    per_s = max(0.0, (long - short) / 1.5)
+    per_trial = n * (max(0.0, short - 0.5 * per_s) + per_s * problem.duration_s)
     where = "per worker thread of the cluster" if args.dask else f"on {workers} local workers"
     total = per_trial * trials / (1 if args.dask else workers)
     return (f"about {duration_text(total)} {where} ({per_trial:.3g} s per trial of {n} scenario(s) "
@@ -274,7 +286,7 @@ def cmd_tune(args) -> int:
     planned = population * (generations + 1)
     workers = args.workers or os.cpu_count() or 1
     if args.dry_run or args.budget > args.max_trials:  # measured, so the user can judge what they asked for
-        guess = estimate_text(args, problem, planned, workers)
+        guess = estimate_text(args, problem, population, planned, workers)
         if not args.dry_run:
             raise P.ParamError(f"--budget {args.budget} is more than --max-trials {args.max_trials}: {guess}; "
                                "lower --budget or raise --max-trials")

@@ -21,6 +21,7 @@ from .plots import MAX_POINTS, LivePlots
 from .runs import RunShelf
 from .scene import MujocoScene
 from .sweep_tab import SweepPanel
+from .tune_tab import TunePanel
 
 LIVE_WINDOW_S = 10.0  # rolling plot window while the arm runs live
 BEAT_S = 1.0  # wall seconds between heartbeats to the page (it reports a silence of 3 s)
@@ -90,6 +91,8 @@ class LabSession:
                                    container=plots_tab)
         with panel.add_tab("Sweep", viser.Icon.GRID_DOTS):
             self.sweep = SweepPanel(target, loop)
+        with panel.add_tab("Tune", viser.Icon.WAND):
+            self.tune = TunePanel(target, loop, self.runs)
         panel.dock_left()
         panel.set_width(520)
         self.frames = 0  # scene frames sent
@@ -141,7 +144,7 @@ class LabSession:
         self.plot_updates += 1
 
     def draw_text(self) -> None:
-        """Status line, metrics, sweep progress and the loop's events (as notifications)."""
+        """Status line, metrics, sweep and tune progress and the loop's events (as notifications)."""
         now = time.monotonic()
         if now - self._beat_at >= BEAT_S:
             self._beat_at, self._beat = now, self._beat + 1
@@ -151,12 +154,13 @@ class LabSession:
         if metrics != self.metrics_md.content:
             self.metrics_md.content = metrics
         self.sweep.sync()
+        self.tune.sync()
         for ev in self.loop.pop_events():
             self.controls.notify_all(ev.title, ev.message, ev.kind)
 
     # --- lifecycle ---------------------------------------------------------------------------------
     def close(self) -> None:
-        """Stop the simulation thread and the sweep; safe to call twice.
+        """Stop the simulation thread, the sweep and the tune; safe to call twice.
 
         The page's handles die with a client's connection (viser drops a disconnected client's
         GUI and scene); for a server target they stay until the server stops.
@@ -166,4 +170,5 @@ class LabSession:
         self.closed = True
         self.controls.close()
         self.sweep.close()
+        self.tune.close()
         self.loop.stop()
