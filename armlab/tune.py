@@ -113,9 +113,14 @@ def parse_scenario(text: str) -> Axis:
     items = [s.strip() for s in spec.split(",")]
     if not sep or not name or not all(items):
         raise P.ParamError(f"malformed --scenario '{text}': expected NAME=V1,V2,..., e.g. target_deg=40,75,110")
+    return scenario_axis(name, items, f"--scenario {name}")
+
+
+def scenario_axis(name: str, items: list[str], where: str) -> Axis:
+    """The validated values ``items`` of scenario parameter ``name``; ``where`` starts a message."""
     values = tuple(P.check_value(name, s) for s in items)
     if len(set(values)) != len(values):
-        raise P.ParamError(f"--scenario {name}: a value appears twice")
+        raise P.ParamError(f"{where}: a value appears twice")
     return Axis(name, values)
 
 
@@ -468,14 +473,6 @@ class Workers(NamedTuple):
     executor: Executor | None
     chunks: int
     watch: ClusterWatch | None = None
-
-    def abandon(self) -> None:
-        """Kill local workers now, so that leaving does not wait for the chunks they run (a
-        Dask cluster drops a closed client's tasks itself)."""
-        if self.executor is not None and self.watch is None:
-            from .lifeline import terminate_workers
-
-            terminate_workers(self.executor)
 
 
 @contextmanager

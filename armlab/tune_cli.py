@@ -255,6 +255,18 @@ def estimate_text(args, problem: TuneProblem, population: int, trials: int, work
             f"of {problem.duration_s:g} s, measured)")
 
 
+def _show(args, doc: dict, text) -> None:
+    """The report on stdout: one JSON document with --json, else ``text(doc)`` and the files."""
+    if args.json:
+        from .cli import emit_json
+
+        emit_json(args, doc)
+        return
+    print(text(doc))
+    for name, path in doc.get("files", {}).items():
+        print(f"{name}: {path}")
+
+
 def _stopped_early(args, result: TuneResult, out: Path | None) -> int:
     """Report a tune that did not finish, keep its files; the exit code."""
     doc = partial_document(args, result)
@@ -266,14 +278,7 @@ def _stopped_early(args, result: TuneResult, out: Path | None) -> int:
         print(f"armlab: tune stopped: {result.reason}; best of {doc['trials']} trials so far: {best} "
               f"({doc['objective']} {result.best.score.objective:.6g}){kept}", file=sys.stderr)
         return 1
-    if args.json:
-        from .cli import emit_json
-
-        emit_json(args, doc)
-    else:
-        print(partial_text(doc))
-        for name, path in doc.get("files", {}).items():
-            print(f"{name}: {path}")
+    _show(args, doc, partial_text)
     print(f"\narmlab: tune interrupted after {doc['trials']} of {doc['planned']} trials: the best so far is "
           f"{'in the JSON above' if args.json else 'above'}{kept}", file=sys.stderr)
     return INTERRUPTED
@@ -325,14 +330,7 @@ def cmd_tune(args) -> int:
     doc = document(args, result, before, after)
     if out is not None:
         doc["files"] = write_outputs(out, doc, result, before, after)
-    if args.json:
-        from .cli import emit_json
-
-        emit_json(args, doc)
-    else:
-        print(report_text(doc))
-        for name, path in doc.get("files", {}).items():
-            print(f"{name}: {path}")
+    _show(args, doc, report_text)
     return 0
 
 

@@ -22,21 +22,6 @@ TUNE = ["tune", "--controller", "fepc", "--tune", "fepc.k_l=0:4", "--tune", "fep
         "--scenario", "target_deg=40,75,110", "--duration", "4", "--budget", "3000"]
 
 
-def _start(args) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "armlab.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def _finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate()
-        raise
-    return proc.returncode, out, err
-
-
 def _trials_in(path) -> int:
     """Trials run so far, from the progress lines on stderr (a file: read while it is written)."""
     try:

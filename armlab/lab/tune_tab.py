@@ -14,7 +14,7 @@ import viser
 
 from .. import params as P
 from ..sweep import Axis
-from ..tune import OBJECTIVES, Bound, TuneProblem, gains, parse_constraint
+from ..tune import OBJECTIVES, Bound, TuneProblem, gains, parse_constraint, scenario_axis
 from .loop import LabLoop
 from .notify import tell
 from .runs import RunShelf
@@ -42,10 +42,7 @@ def parse_values(name: str, label: str, text: str) -> Axis | None:
         return None
     if not all(items):
         raise P.ParamError(f"{label}: an empty value in '{text}'; give values separated by commas")
-    values = tuple(P.check_value(name, t) for t in items)
-    if len(set(values)) != len(values):
-        raise P.ParamError(f"{label}: a value appears twice in '{text}'")
-    return Axis(name, values)
+    return scenario_axis(name, items, label)
 
 
 def _fmt(v: float) -> str:
