@@ -61,11 +61,11 @@ class TuneState:
         return elapsed / self.done * max(0, self.planned - self.done)
 
 
-def _worker_init(parent_pid: int) -> None:
+def _worker_init(parent_pid: int, nice: int) -> None:
     """In the tune's worker: die with the lab (armlab.lifeline), and let the live arm go first."""
     die_with_parent(parent_pid)
     try:
-        os.nice(WORKER_NICE)
+        os.nice(nice)
     except OSError:
         pass
 
@@ -73,7 +73,7 @@ def _worker_init(parent_pid: int) -> None:
 def _tune_pool() -> ProcessPoolExecutor:
     """One worker process, spawned (the lab runs threads), as lifeline.process_pool but nice'd."""
     return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_worker_init, initargs=(os.getpid(),))
+                               initializer=_worker_init, initargs=(os.getpid(), WORKER_NICE))
 
 
 class BackgroundTune:
