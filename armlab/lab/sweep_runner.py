@@ -45,7 +45,7 @@ def _sort_key(metric: str, row: list, n_axes: int):
 
 
 MAX_CONCURRENT = 2  # sweeps at once in one server: sandbox mode has a panel per tab
-_RUNNING = threading.BoundedSemaphore(MAX_CONCURRENT)
+BACKGROUND_SLOTS = threading.BoundedSemaphore(MAX_CONCURRENT)
 
 
 class BackgroundSweep:
@@ -70,7 +70,7 @@ class BackgroundSweep:
         with self._lock:
             if self._state.running:
                 raise P.ParamError("a sweep is already running")
-            if not _RUNNING.acquire(blocking=False):
+            if not BACKGROUND_SLOTS.acquire(blocking=False):
                 raise P.ParamError(f"{MAX_CONCURRENT} sweeps are already running on this server "
                                    "(each takes a CPU core from the live arms); try again shortly")
             self._state = SweepState(axes=list(axes), total=total, running=True)
@@ -101,7 +101,7 @@ class BackgroundSweep:
             self._state.running = False
             self._state.error = error
             self._state.wall_s = wall
-        _RUNNING.release()
+        BACKGROUND_SLOTS.release()
 
     def cancel(self) -> None:
         self._cancel.set()

@@ -26,7 +26,7 @@ from ..tune import Cancelled, TrialRecord, TuneProblem, TuneResult, optimise, pl
 from .lessons import Lesson, Side, run_lesson
 from .loop import LabLoop
 from .runs import RunShelf
-from .sweep_runner import _RUNNING as BACKGROUND_SLOTS  # sweeps and tunes share the spare cores
+from .sweep_runner import BACKGROUND_SLOTS  # sweeps and tunes share the spare cores
 
 MAX_BUDGET = 400  # trials: minutes on one core; more is `armlab tune`'s job
 DURATION_RANGE_S = (0.5, 20.0)
