@@ -148,6 +148,17 @@ def test_the_presenter_steers_a_viewer_only_watches(pages, present):
     time.sleep(1.0)
     assert app.loop.status().playing
 
+    # what a viewer may do: take the run and its setting home (the downloads change nothing)
+    viewer.get_by_role("tab", name="Presets").click()  # tabs are the page's own, open to all
+    for name in ("Download run (CSV)", "Download parameters (JSON)"):
+        assert not viewer.get_by_role("button", name=name).is_disabled(), name
+    with viewer.expect_download(timeout=20_000) as dl:
+        viewer.get_by_role("button", name="Download run (CSV)").click()
+    assert dl.value.suggested_filename.startswith("armlab-epc-")
+    assert open(dl.value.path()).read().startswith("# armlab run")
+    assert app.loop.status().playing and _settled(app)["target_deg"] == before
+    viewer.get_by_role("tab", name="Run").click()
+
     # the presenter steers: the arm follows, and every page shows it
     _press(presenter, "Home")
     _press(presenter, "ArrowRight")

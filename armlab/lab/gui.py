@@ -264,6 +264,8 @@ class LabControls:
             csv_btn.on_click(lambda e: self._download_csv(e))
             json_btn = gui.add_button("Download parameters (JSON)", icon=viser.Icon.DOWNLOAD)
             json_btn.on_click(lambda e: self._download_json(e))
+            if self.room is not None:  # a viewer in present mode may take the run home too
+                self.room.open_to_viewers(csv_btn, json_btn)
             up = gui.add_upload_button("Upload parameters (JSON)", icon=viser.Icon.UPLOAD,
                                        mime_type="application/json")
             up.on_upload(lambda e: self._upload(e))

@@ -55,7 +55,7 @@ HAND_OVER, TAKE_BACK = "Let everyone steer", "Take back control"
 SCRIPT = r"""
 (function () {
   if (window.__armlabRoles) return;
-  const R = window.__armlabRoles = {claimed: {}, readonly: false};
+  const R = window.__armlabRoles = {claimed: {}, readonly: false, free: new Set()};
   const KEY = 'armlab.presenter';
   const q = new URLSearchParams(location.search);
   if (q.has('presenter')) {  // keep it for this tab's reloads; off the (projected) address bar
@@ -74,7 +74,7 @@ SCRIPT = r"""
     const c = el && el.closest && el.closest(CONTROLS);
     if (!c || c.closest('[role=tab]')) return false;
     for (let a = c, i = 0; a && i < 12 && !(a !== c && a.matches(STOP)); a = a.parentElement, i++) {
-      if (a.id && UUID.test(a.id)) return true;
+      if (a.id && UUID.test(a.id)) return !R.free.has(a.id);
       if (a.classList.contains('mantine-Flex-root') &&
           Array.from(a.querySelectorAll('label[for]')).some((l) => UUID.test(l.getAttribute('for')))) return true;
     }
@@ -92,6 +92,7 @@ SCRIPT = r"""
     });
     const line = document.querySelector('[data-armlab-role]');
     R.readonly = !!line && line.getAttribute('data-armlab-role') === 'watch';
+    R.free = new Set(((line && line.getAttribute('data-armlab-free')) || '').split(' ').filter(Boolean));
     if (R.readonly) {
       document.querySelectorAll(CONTROLS).forEach((el) => {
         if (el.hasAttribute('data-armlab-locked') || !lockable(el)) return;
@@ -150,8 +151,9 @@ class Room:
         self._pages: dict[int, _Page] = {}
         self._pending: dict[str, tuple[int | None, str, float]] = {}  # what → (by whom, text, when)
         self._closed = threading.Event()
+        self._open_to_viewers: set[str] = set()  # GUI elements a viewer may press (downloads)
         if mode == "present":
-            install_gate(server, self.may_steer)
+            install_gate(server, self.may_steer, self._open_to_viewers)
 
     # --- who steers --------------------------------------------------------------------------------
     def may_steer(self, client_id: int) -> bool:
@@ -160,6 +162,11 @@ class Room:
             return True
         page = self._pages.get(client_id)
         return page is not None and page.role == "presenter"
+
+    def open_to_viewers(self, *handles) -> None:
+        """Let viewers press these buttons too: ones that only send the asking page something (a
+        download) and change nothing in the lab."""
+        self._open_to_viewers.update(h._impl.uuid for h in handles)
 
     def role(self, client_id: int) -> str | None:
         page = self._pages.get(client_id)
@@ -195,7 +202,9 @@ class Room:
     def _line_html(self, page: _Page) -> str:
         role = "watch" if not self.may_steer(page.client.client_id) else "steer"
         text = LINES[(page.role, self.handed_over)]
+        free = html.escape(" ".join(sorted(self._open_to_viewers)))
         return (f'<div class="armlab-role" data-armlab-role="{role}" data-armlab-page="{html.escape(page.nonce)}" '
+                f'data-armlab-free="{free}" '
                 f'style="margin:0 0.75em;padding:0.2em 0.5em;border-left:3px solid #d9480f">{text}</div>' + run_once_html(script()))
 
     def _claim(self, page: _Page) -> None:
@@ -280,9 +289,10 @@ class Room:
                     tell(client, text, "Reset to defaults (Run tab) brings back the starting values.", "blue")
 
 
-def install_gate(server: viser.ViserServer, may_steer) -> None:
-    """Drop every message but :data:`HARMLESS` from a page ``may_steer(client_id)`` refuses,
-    before viser applies it to any control or scene handler.
+def install_gate(server: viser.ViserServer, may_steer, open_uuids=frozenset()) -> None:
+    """Drop every message but :data:`HARMLESS` (and presses of the buttons in ``open_uuids``)
+    from a page ``may_steer(client_id)`` refuses, before viser applies it to any control or
+    scene handler.
 
     viser 1.1.1 has no public hook for this: the gate wraps its server's dispatch method (the
     test ``test_lab_presenter`` proves in Chromium that a viewer's change is dropped, so a viser
@@ -292,7 +302,9 @@ def install_gate(server: viser.ViserServer, may_steer) -> None:
     dispatch = ws._handle_incoming_message
 
     async def gated(client_id, message):
-        if isinstance(message, HARMLESS) or may_steer(client_id):
+        if (isinstance(message, HARMLESS) or may_steer(client_id)
+                or (isinstance(message, _messages.GuiUpdateMessage) and message.uuid in open_uuids
+                    and set(message.updates) <= {"value"})):
             await dispatch(client_id, message)
 
     ws._handle_incoming_message = gated
