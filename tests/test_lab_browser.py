@@ -394,7 +394,9 @@ def test_dragging_the_forearm_pulls_the_arm(browser, lab):
     shows in the CSV's applied_torque column); released, the pull stops."""
     page = _open(browser, lab.url)
     loop = lab.loop
-    assert loop.wait_for(lambda s: s.playing and abs(s.snapshot.angle_deg - 75.0) < 10.0, 60)
+    # still, so the hand is where the page draws it when the mouse goes down on it
+    assert loop.wait_for(lambda s: s.playing and abs(s.snapshot.angle_deg - 75.0) < 10.0
+                         and abs(s.snapshot.velocity) < 0.02, 60)
     hand = "/arm/body_forearm/geom_hand"
     elbow = "/arm/body_forearm/geom_pulley"
     assert _until(lambda: _screen_of(page, hand) is not None and _screen_of(page, elbow) is not None)
