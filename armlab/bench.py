@@ -270,7 +270,7 @@ def run_bench(args) -> int:
     if getattr(args, "clients", None):  # the lab under load: N stand-in browser tabs
         from .harness.load import format_load, run_load
 
-        result = run_load(args.mode, args.clients, args.seconds or 20.0)
+        result = run_load(args.mode, args.clients, args.seconds or 20.0, engine=args.engine)
         if args.json:
             emit_json(args, result)
         else:

@@ -160,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="load the browser lab with N websocket tabs (see python -m armlab.harness.load)")
     bench.add_argument("--mode", choices=("shared", "sandbox"), default="shared",
                        help="with --clients: one shared arm, or a session per tab")
+    bench.add_argument("--engine", choices=("process", "group", "threads"), default="process",
+                       help="with --clients --mode sandbox: the arms in a loop process (default), on "
+                            "one thread of the lab's process, or a thread each")
     bench.add_argument("--seconds", type=float, default=None,
                        help="measured wall seconds: with --clients in all (default 20), with --lab per speed (default 3)")
     bench.set_defaults(func=cmd_bench)

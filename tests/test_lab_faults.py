@@ -106,7 +106,10 @@ def test_sandbox_sessions_are_independent_limited_and_freed(pool, sandbox):
         pool.close(t)
     assert _until(lambda: not sandbox.sessions() and len(sandbox.group) == 0)
     sandbox.stop()
-    assert _lab_threads() == [n for n in threads_before if n not in ("armlab-pump", "armlab-sim-group", "armlab-build")]
+    assert _lab_threads() == [n for n in threads_before
+                              if n not in ("armlab-pump", "armlab-sim-group", "armlab-build", "armlab-loop-host",
+                                        "armlab-loop-send")]
+    assert not sandbox.group.alive  # the loop process ended with the lab
 
 
 def test_disconnect_mid_update_mid_trial_mid_download(pool, sandbox, capfd):
@@ -257,7 +260,17 @@ def test_bad_uploads_are_refused_and_the_setting_stays(pool, sandbox):
     assert "1 changed" in said and "target_deg 75 → 50" in said  # one notice, saying what changed
 
 
-def test_a_failing_controller_pauses_only_its_session(pool, sandbox, monkeypatch):
+@pytest.fixture
+def sandbox_here():
+    """Sandbox arms stepped in this process: a controller patched in here exists only here."""
+    app = LabApp(port=0, controller="epc", mode="sandbox", max_sessions=3, autoplay=False,
+                 engine="group").start()
+    yield app
+    app.stop()
+
+
+def test_a_failing_controller_pauses_only_its_session(pool, sandbox_here, monkeypatch):
+    sandbox = sandbox_here
     monkeypatch.setitem(CONTROLLERS, "boom", _Boom)
     a, sa = open_tab(pool, sandbox)
     b, sb = open_tab(pool, sandbox)

@@ -39,6 +39,18 @@ def rss_mb(pid: int | str = "self") -> float:
     return float("nan")
 
 
+def process_cpu_s(pid: int | None) -> float:
+    """CPU seconds (user + system) used so far by process ``pid`` (Linux /proc); 0 when None."""
+    if pid is None:
+        return 0.0
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def thread_cpu_s() -> dict[str, float]:
     """CPU seconds used so far by this process's Python threads, summed by name (a pool's
     numbered workers, e.g. ThreadPoolExecutor-0_3, as one)."""
@@ -102,7 +114,7 @@ def paced_speed(s0, s1, wall: float) -> float:
 
 
 def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
-             controller: str = "epc", max_sessions: int | None = None, engine: str = "group") -> dict:
+             controller: str = "epc", max_sessions: int | None = None, engine: str = "process") -> dict:
     """Serve, connect ``clients`` tabs, play every session, measure ``seconds``; a report dict."""
     from ..lab.app import LabApp
 
@@ -129,9 +141,12 @@ def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
         child.stdin.flush()
         st0 = {k: s.loop.status() for k, s in sessions.items()}
         f0 = {k: (s.frames, s.plot_updates) for k, s in sessions.items()}
+        loops_pid = getattr(app.group, "pid", None)  # the loop process (engine "process")
         w0, c0, th0, load0 = time.perf_counter(), time.process_time(), thread_cpu_s(), os.getloadavg()
+        l0 = process_cpu_s(loops_pid)
         time.sleep(seconds)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        loops_cpu = process_cpu_s(loops_pid) - l0
         th1, load1 = thread_cpu_s(), os.getloadavg()
         st1 = {k: s.loop.status() for k, s in sessions.items()}
         child.stdin.write("report\n")
@@ -143,6 +158,7 @@ def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
         dropped = {k: st1[k].dropped_s - st0[k].dropped_s for k in sessions}
         sim_s = sum(st1[k].snapshot.time - st0[k].snapshot.time for k in sessions)
         rss1 = rss_mb()
+        passes = list(app.pump_passes)
     finally:
         if child.poll() is None:
             child.stdin.close()
@@ -171,7 +187,13 @@ def run_load(mode: str = "sandbox", clients: int = 16, seconds: float = 30.0,
         "tab_plots_per_s": spread(t["plots_per_s"] for t in served),
         "tab_kbytes_per_s": spread(t["kbytes_per_s"] for t in served),
         "tab_kbytes_per_s_by_kind": tabs.get("kinds", {}),  # the first tab's, split by what they carry
-        "server_cpu_cores": round(cpu / wall, 3),
+        # the pump's passes over every tab: wall ms and its own CPU ms (the rest it waited)
+        "pump_pass_ms": spread(1000 * w for w, _ in passes),
+        "pump_pass_cpu_ms": spread(1000 * c for _, c in passes),
+        "server_cpu_cores": round(cpu / wall, 3),  # the lab's own process (pages; the arms too unless engine "process")
+        "loop_process_cpu_cores": round(loops_cpu / wall, 3),  # engine "process": the arms' process
+        "lab_cpu_cores": round((cpu + loops_cpu) / wall, 3),  # both: what the lab costs the machine
+        "lab_cpu_ms_per_session_sim_s": round(1000 * (cpu + loops_cpu) / max(sim_s, 1e-9), 2),
         "server_cpu_cores_per_session": round(cpu / wall / max(len(sessions), 1), 4),
         # per simulated second of one session: what a session costs at x1 however busy the machine
         # (a starved run simulates less and draws less; this figure stays comparable)
@@ -206,8 +228,11 @@ def format_load(r: dict) -> str:
         f"  data received per tab        {s(r['tab_kbytes_per_s'], ' KB/s')}",
         f"    of which (first tab)       {', '.join(f'{k} {v:g}' for k, v in r['tab_kbytes_per_s_by_kind'].items())} KB/s",
         f"  frames/s sent per session    {s(r['server_frames_per_s_per_session'])}",
+        f"  pump pass over every tab     {s(r['pump_pass_ms'], ' ms')} (its CPU {s(r['pump_pass_cpu_ms'], ' ms')})",
         f"  server CPU                   {r['server_cpu_cores']:.2f} cores, {r['server_cpu_cores_per_session']:.4f} per session "
         f"(tabs' process: {r['client_process_cpu_cores']:.2f})",
+        f"  loop process CPU             {r['loop_process_cpu_cores']:.2f} cores; the lab in all "
+        f"{r['lab_cpu_cores']:.2f} cores, {r['lab_cpu_ms_per_session_sim_s']:g} ms per session-second",
         f"    by thread                  {', '.join(f'{k} {v:g}' for k, v in r['server_cpu_cores_by_thread'].items())}",
         f"  server CPU per session       {r['server_cpu_ms_per_session_sim_s']:g} ms per simulated s "
         f"({', '.join(f'{k} {v:g}' for k, v in r['server_cpu_ms_per_session_sim_s_by_thread'].items())})",
@@ -226,8 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--controller", default="epc")
     ap.add_argument("--max-sessions", type=int, default=None)
-    ap.add_argument("--engine", choices=("group", "threads"), default="group",
-                    help="sandbox: every session's loop on one thread (default) or a thread each")
+    ap.add_argument("--engine", choices=("process", "group", "threads"), default="process",
+                    help="sandbox: the arms in a loop process of their own (default), on one thread "
+                         "of the lab's process, or a thread each")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     r = run_load(a.mode, a.clients, a.seconds, a.controller, a.max_sessions, a.engine)

@@ -105,6 +105,15 @@ def _lab_threads() -> list[str]:
     return sorted(t.name for t in threading.enumerate() if t.name.startswith("armlab-"))
 
 
+def lab_rss_mb(app) -> float:
+    """Resident memory of the lab: its process and, with sandbox engine "process", the loop process."""
+    pid = getattr(app.group, "pid", None)
+    try:
+        return rss_mb() + (rss_mb(pid) if pid is not None else 0.0)
+    except OSError:  # the loop process has ended
+        return rss_mb()
+
+
 def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", seed: int = 1,
              warmup_s: float | None = None, sample_s: float = 5.0) -> dict:
     """Serve, churn ``clients`` tabs for ``seconds``; the report dict (see the module doc)."""
@@ -123,16 +132,17 @@ def run_soak(seconds: float = 600.0, clients: int = 8, mode: str = "sandbox", se
         peak_sessions = 0
         while child.poll() is None:
             time.sleep(sample_s if seconds > 30 else 1.0)
-            rss.append((time.monotonic() - t0, rss_mb()))
+            rss.append((time.monotonic() - t0, lab_rss_mb(app)))
             peak_sessions = max(peak_sessions, len(app.sessions()))
         tabs = json.loads(child.stdout.read().strip().splitlines()[-1])
         drained = _wait(lambda: len(app.sessions()) == (1 if mode == "shared" else 0), 20)
         left = {"sessions": len(app.sessions()) - (1 if mode == "shared" else 0),
                 "group_loops": len(app.group) if app.group is not None else 0}
-        rss_end_connected = rss[-1][1] if rss else rss_mb()
-        from ..lab.app import release_freed_memory
+        rss_end_connected = rss[-1][1] if rss else lab_rss_mb(app)
+        from ..lab.memory import release_freed_memory
         release_freed_memory()
-        rss_idle = rss_mb()  # every tab gone: what the churn left in the process
+        time.sleep(2.0)  # the loop process hands back its own a second after the last arm left
+        rss_idle = lab_rss_mb(app)  # every tab gone: what the churn left in the process
         app.stop()
         left["lab_threads"] = [n for n in _wait_threads(threads_before)]
     finally:

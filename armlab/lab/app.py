@@ -5,7 +5,8 @@ sees and controls the same arm. ``present``: the same one arm, steered only from
 with the presenter's link (:mod:`armlab.lab.roles`) until the presenter hands over.
 ``sandbox``: a session per browser tab, built on that client's GUI and scene when it connects
 (one at a time, on the builder thread) and freed when it disconnects; past ``max_sessions`` a
-tab gets a "lab is full" message instead. One pump thread redraws every session from its loop's
+tab gets a "lab is full" message instead. Its arms run in the loop process (engine ``process``,
+:mod:`.loop_host`), so this process only draws: each process has a core to itself. One pump thread redraws every session from its loop's
 published status: the scene at 30 Hz, plots at 10 Hz, text at about 4 Hz (sandbox: 20, 10 and
 2.5 Hz), each session's frame grouped into one websocket window, skipping a tab that has not
 taken what it was sent (:mod:`.backlog`). It never touches the simulation — only snapshots and
@@ -14,14 +15,13 @@ the run record.
 
 from __future__ import annotations
 
-import ctypes
-import gc
 import queue
 import secrets
 import sys
 import threading
 import time
 import warnings
+from collections import deque
 from pathlib import Path
 
 import rich
@@ -31,6 +31,8 @@ from ..plant import load_model
 from . import viser_speedup
 from .backlog import MAX_BACKLOG_BYTES, unsent_bytes
 from .loop import LabLoop, LoopGroup
+from .loop_host import LoopHost
+from .memory import release_freed_memory
 from .roles import ROOM_MODES, Room
 from .session import LabSession
 
@@ -46,7 +48,9 @@ SANDBOX_PLOT_EVERY = 2  # 10 Hz
 SANDBOX_TEXT_EVERY = 8  # 2.5 Hz: metrics are recomputed from the run at each text update
 SANDBOX_PLOT_POINTS = 500  # a whole run's points (the live window has plots.LIVE_POINTS)
 SANDBOX_TICK_S = 0.005  # the loop group's turn: every session's commands and steps each 5 ms (10 ms: no less CPU)
-ENGINES = ("group", "threads")  # sandbox: all loops on one thread (measured cheaper), or one each
+# sandbox: every loop in the loop process (the lab's process then only draws: two cores, not one),
+# all on one thread of this process (measured cheaper than threads), or a thread each
+ENGINES = ("process", "group", "threads")
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 MODES = ("shared", "sandbox", "present")
 ONE_ARM = ROOM_MODES  # one session on the server's GUI and scene
@@ -58,28 +62,6 @@ warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection"
 rich.get_console().stderr = True
 MAX_SESSIONS = 40
 BUILD_REST = 1.0  # after building a session, the builder rests this many times as long as the build took
-
-
-def _malloc_trim():
-    try:
-        return ctypes.CDLL("libc.so.6").malloc_trim
-    except (OSError, AttributeError):  # not glibc
-        return None
-
-
-_TRIM = _malloc_trim()
-
-
-def release_freed_memory() -> None:
-    """Collect a closed session's cycles and hand freed heap back to the OS.
-
-    Measured (soak, 8 tabs churning for 10 min): without this, resident memory grew ~1.2 MB per
-    closed session — not a leak (the sessions are gone) but glibc keeping the freed MuJoCo and
-    record buffers in its per-thread arenas; with it, ~0.04 MB.
-    """
-    gc.collect()
-    if _TRIM is not None:
-        _TRIM(0)
 
 
 def _shared_part(name: str) -> property:
@@ -99,7 +81,7 @@ class LabApp:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, values: dict | None = None,
                  controller: str = "constant", model_path: str | Path | None = None,
-                 mode: str = "shared", max_sessions: int = MAX_SESSIONS, engine: str = "group",
+                 mode: str = "shared", max_sessions: int = MAX_SESSIONS, engine: str = "process",
                  autoplay: bool = True):
         if mode not in MODES:
             raise ValueError(f"unknown mode '{mode}'; choose from {', '.join(MODES)}")
@@ -126,7 +108,9 @@ class LabApp:
         self._trim_due = threading.Event()  # a session closed: hand its memory back when idle
         self.shared: LabSession | None = None
         self.engine = engine
-        self.group = LoopGroup(SANDBOX_TICK_S) if mode == "sandbox" and engine == "group" else None
+        self.group: LoopGroup | LoopHost | None = None
+        if mode == "sandbox" and engine != "threads":
+            self.group = LoopHost(SANDBOX_TICK_S) if engine == "process" else LoopGroup(SANDBOX_TICK_S)
         loop = LabLoop(values, controller, model_path) if mode in ONE_ARM else None
         # present mode: the presenter's link carries this; no page is ever sent it
         self.token = secrets.token_urlsafe(16) if mode == "present" else None
@@ -156,6 +140,9 @@ class LabApp:
             raise
         self._stop = threading.Event()
         self._pump = threading.Thread(target=self._run, name="armlab-pump", daemon=True)
+        # the pump's last passes over every session: (wall s, its CPU s) — a pass whose wall time
+        # is much more than its CPU waited (for the interpreter lock, or for a core)
+        self.pump_passes: deque[tuple[float, float]] = deque(maxlen=200)
 
     # --- shared mode's one session (what tests and the bench read) ----------------------------------
     loop = _shared_part("loop")
@@ -280,7 +267,10 @@ class LabApp:
         if not left:  # a tab that closed while it waited is not built
             try:
                 values, controller, model_path = self._defaults
-                loop = LabLoop(values, controller, model_path, tick_s=SANDBOX_TICK_S)
+                if isinstance(self.group, LoopHost):
+                    loop = self.group.new_loop(values, controller, model_path, SANDBOX_TICK_S)
+                else:
+                    loop = LabLoop(values, controller, model_path, tick_s=SANDBOX_TICK_S)
                 session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
                                      camera=self.server.initial_camera, plot_points=SANDBOX_PLOT_POINTS)
                 loop.start(self.group)
@@ -317,6 +307,7 @@ class LabApp:
         next_t = time.perf_counter()
         n = 0
         while not self._stop.is_set():
+            pass_wall, pass_cpu = time.perf_counter(), time.thread_time()
             for cid, session in self.sessions().items():
                 if self._stop.is_set():  # a pass over many tabs on a busy machine: stop() waits for no more
                     break
@@ -339,6 +330,7 @@ class LabApp:
                 except Exception as exc:  # a drawing problem (or a tab just gone) must not stop the lab
                     if not session.closed:
                         print(f"armlab lab: redraw failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+            self.pump_passes.append((time.perf_counter() - pass_wall, time.thread_time() - pass_cpu))
             n += 1
             next_t += period
             delay = next_t - time.perf_counter()

@@ -45,6 +45,59 @@ DRAG_DAMPING = 0.5  # N·m·s per rad: the pull does not swing the arm by itself
 DRAG_MAX_NM = 20.0  # as strong as the strongest push
 
 
+# --- what a command may carry: checked where it is given (any thread), so a bad value is refused
+# at once with the reason, whichever engine then applies it (this thread or the loop process) ---
+def check_setting(values: dict[str, object], controller: str | None) -> dict[str, float]:
+    checked = P.resolve(values)  # defaults for anything unnamed: a setting is complete
+    if controller is not None:
+        check_controller(controller)
+    return checked
+
+
+def check_controller(name: str) -> str:
+    if name not in CONTROLLERS:
+        raise P.ParamError(f"unknown controller '{name}'; choose from {', '.join(CONTROLLERS)}")
+    return name
+
+
+def check_speed(speed: object) -> float:
+    lo, hi = SPEED_RANGE
+    s = float(speed)
+    if not (lo <= s <= hi):
+        raise P.ParamError(f"speed {speed} is outside [{lo:g}, {hi:g}] × real time")
+    return s
+
+
+def check_trial(duration_s: object) -> float:
+    lo, hi = TRIAL_RANGE_S
+    d = float(duration_s)
+    if not (lo <= d <= hi):
+        raise P.ParamError(f"trial length {duration_s} s is outside [{lo:g}, {hi:g}] s")
+    return d
+
+
+def check_pulse(torque_nm: object, duration_s: object) -> tuple[float, float]:
+    tlo, thi, dlo, dhi = PULSE_RANGE
+    if not (tlo <= torque_nm <= thi and dlo <= duration_s <= dhi):
+        raise P.ParamError(f"pulse must be within [{tlo:g}, {thi:g}] N·m for [{dlo:g}, {dhi:g}] s")
+    return float(torque_nm), float(duration_s)
+
+
+def check_drag(angle_rad: object) -> float | None:
+    if angle_rad is not None and not math.isfinite(float(angle_rad)):
+        raise P.ParamError(f"drag angle {angle_rad} is not a finite number")
+    return None if angle_rad is None else float(angle_rad)
+
+
+def check_program(kind: str, other_deg: float, period_s: float) -> TargetProgram:
+    try:
+        program = TargetProgram(kind, float(other_deg), float(period_s))
+    except ValueError as exc:
+        raise P.ParamError(str(exc)) from None
+    P.check_value("target_deg", other_deg)
+    return program
+
+
 @dataclass(frozen=True)
 class LabEvent:
     """Something the user should be told once: ``kind`` is info, warning or error."""
@@ -142,7 +195,95 @@ class _Pace:
         return (s1 - s0) / (w1 - w0) if w1 - w0 > 0.2 else math.nan
 
 
-class LabLoop:
+class LoopReader:
+    """What any thread may read of a loop: its published status, events, run and metrics.
+
+    Shared by the loop itself and by a :class:`~armlab.lab.loop_host.RemoteLoop` (the same
+    loop run in the loop process, its status and record mirrored here). A subclass keeps
+    ``_status``, ``record``, ``_events``, ``_step`` and ``_push`` current.
+    """
+
+    _status: LabStatus
+    record: RunRecord
+    _events: queue.Queue
+    _step: _Step
+    _push: _Push | None
+
+    # --- reading (any thread) --------------------------------------------------------------------
+    def status(self) -> LabStatus:
+        return self._status
+
+    def pop_events(self) -> list[LabEvent]:
+        out = []
+        while True:
+            try:
+                out.append(self._events.get_nowait())
+            except queue.Empty:
+                return out
+
+    def current_run(self, attempts: int = 50) -> RunCopy:
+        """The current run's rows, controller, values and metrics, all of one run.
+
+        Read from another thread while the loop may start a new run: a copy whose rows and
+        status disagree on the run is read again (the loop publishes right after a reset).
+        """
+        for _ in range(attempts):
+            s = self._status
+            generation, columns, rows = self.record.generation_table()
+            step, push = self.step_metrics(), self.disturbance_metrics()
+            if generation == s.run == self._status.run == self.record.generation:
+                return RunCopy(columns, rows, s.controller, s.values, step, push)
+            time.sleep(0.005)
+        raise P.ParamError("the run kept restarting while it was being copied; try again")
+
+    def run_table(self) -> tuple[list[str], np.ndarray]:
+        """The current run as ``armlab run --csv`` has it: (columns, rows), one row per 10 ms."""
+        columns, rows = self.record.table()
+        keep = [i for i, c in enumerate(columns) if not c.startswith("lab.")]
+        return [columns[i] for i in keep], rows[:, keep]
+
+    def step_metrics(self) -> dict | None:
+        """DESIGN §4 metrics of the step being answered now, or None (no step to measure)."""
+        step, status, push = self._step, self._status, self._push
+        if status.program.kind == "sine":
+            return None
+        _, rows = self.record.since("time", step.start_s, ("time", "angle"))
+        if push is not None and push.start_s >= step.start_s:  # a push is measured on its own
+            rows = rows[rows[:, 0] < push.start_s]
+        if len(rows) < 3:
+            return None
+        t = rows[:, 0] - step.start_s
+        q = np.degrees(rows[:, 1])
+        try:
+            return step_info(t, q, step.target_deg, step.initial_deg)
+        except Exception:  # a metric must never take the UI down
+            return None
+
+    def disturbance_metrics(self) -> dict | None:
+        """Peak deviation and recovery time of the last push of this run, or None (no push)."""
+        push = self._push
+        if push is None:
+            return None
+        _, rows = self.record.since("time", push.start_s, ("time", "angle"))
+        if len(rows) < 2:
+            return None
+        try:
+            return disturbance_info(rows[:, 0], np.degrees(rows[:, 1]), push.start_s, push.end_s,
+                                    push.reference_deg)
+        except Exception:  # a metric must never take the UI down
+            return None
+
+    def wait_for(self, predicate: Callable[[LabStatus], bool], timeout: float = 10.0) -> bool:
+        """Block until ``predicate(status)`` holds (True) or ``timeout`` wall seconds pass."""
+        end = time.perf_counter() + timeout
+        while time.perf_counter() < end:
+            if predicate(self._status):
+                return True
+            time.sleep(0.005)
+        return predicate(self._status)
+
+
+class LabLoop(LoopReader):
     """The arm, its controller, the run record and the pacing, owned by one thread."""
 
     def __init__(self, values: dict[str, float] | None = None, controller: str = "constant",
@@ -251,9 +392,7 @@ class LabLoop:
     def set_params(self, values: dict[str, object], controller: str | None = None) -> None:
         """Queue a whole setting (preset, upload); all validated first, so none or all apply.
         The run restarts from the initial angle."""
-        checked = P.resolve(values)  # defaults for anything unnamed: a setting is complete
-        if controller is not None and controller not in CONTROLLERS:
-            raise P.ParamError(f"unknown controller '{controller}'")
+        checked = check_setting(values, controller)
 
         def apply():
             self._values = checked
@@ -265,8 +404,7 @@ class LabLoop:
 
     def set_controller(self, name: str) -> None:
         """Queue a switch of controller; the run restarts from the initial angle."""
-        if name not in CONTROLLERS:
-            raise P.ParamError(f"unknown controller '{name}'; choose from {', '.join(CONTROLLERS)}")
+        check_controller(name)
         self._send(lambda: self._use_controller(name))
 
     def play(self) -> None:
@@ -283,115 +421,28 @@ class LabLoop:
         self._send(self._reset_run)
 
     def set_speed(self, speed: float) -> None:
-        lo, hi = SPEED_RANGE
-        s = float(speed)
-        if not (lo <= s <= hi):
-            raise P.ParamError(f"speed {speed} is outside [{lo:g}, {hi:g}] × real time")
+        s = check_speed(speed)
         self._send(lambda: self._set_speed(s))
 
     def run_trial(self, duration_s: float) -> None:
         """Queue a whole trial from the initial angle, simulated as fast as the CPU allows."""
-        lo, hi = TRIAL_RANGE_S
-        d = float(duration_s)
-        if not (lo <= d <= hi):
-            raise P.ParamError(f"trial length {duration_s} s is outside [{lo:g}, {hi:g}] s")
+        d = check_trial(duration_s)
         self._send(lambda: self._trial(d))
 
     def pulse(self, torque_nm: float, duration_s: float) -> None:
         """Queue a torque pulse on the elbow (flexing positive), e.g. a push on the hand."""
-        tlo, thi, dlo, dhi = PULSE_RANGE
-        if not (tlo <= torque_nm <= thi and dlo <= duration_s <= dhi):
-            raise P.ParamError(f"pulse must be within [{tlo:g}, {thi:g}] N·m for [{dlo:g}, {dhi:g}] s")
-        self._send(lambda: self._start_pulse(float(torque_nm), float(duration_s)))
+        torque, duration = check_pulse(torque_nm, duration_s)
+        self._send(lambda: self._start_pulse(torque, duration))
 
     def drag(self, angle_rad: float | None) -> None:
         """Queue a pull of the forearm toward ``angle_rad`` (a spring, while the pointer holds
         it, as MuJoCo's viewers perturb a body); None releases it."""
-        if angle_rad is not None and not math.isfinite(float(angle_rad)):
-            raise P.ParamError(f"drag angle {angle_rad} is not a finite number")
-        target = None if angle_rad is None else float(angle_rad)
+        target = check_drag(angle_rad)
         self._send(lambda: setattr(self, "_drag_rad", target))
 
     def set_program(self, kind: str, other_deg: float = 30.0, period_s: float = 4.0) -> None:
-        try:
-            program = TargetProgram(kind, float(other_deg), float(period_s))
-        except ValueError as exc:
-            raise P.ParamError(str(exc)) from None
-        P.check_value("target_deg", other_deg)
+        program = check_program(kind, other_deg, period_s)
         self._send(lambda: self._set_program(program))
-
-    # --- reading (any thread) --------------------------------------------------------------------
-    def status(self) -> LabStatus:
-        return self._status
-
-    def pop_events(self) -> list[LabEvent]:
-        out = []
-        while True:
-            try:
-                out.append(self._events.get_nowait())
-            except queue.Empty:
-                return out
-
-    def current_run(self, attempts: int = 50) -> RunCopy:
-        """The current run's rows, controller, values and metrics, all of one run.
-
-        Read from another thread while the loop may start a new run: a copy whose rows and
-        status disagree on the run is read again (the loop publishes right after a reset).
-        """
-        for _ in range(attempts):
-            s = self._status
-            generation, columns, rows = self.record.generation_table()
-            step, push = self.step_metrics(), self.disturbance_metrics()
-            if generation == s.run == self._status.run == self.record.generation:
-                return RunCopy(columns, rows, s.controller, s.values, step, push)
-            time.sleep(0.005)
-        raise P.ParamError("the run kept restarting while it was being copied; try again")
-
-    def run_table(self) -> tuple[list[str], np.ndarray]:
-        """The current run as ``armlab run --csv`` has it: (columns, rows), one row per 10 ms."""
-        columns, rows = self.record.table()
-        keep = [i for i, c in enumerate(columns) if not c.startswith("lab.")]
-        return [columns[i] for i in keep], rows[:, keep]
-
-    def step_metrics(self) -> dict | None:
-        """DESIGN §4 metrics of the step being answered now, or None (no step to measure)."""
-        step, status, push = self._step, self._status, self._push
-        if status.program.kind == "sine":
-            return None
-        _, rows = self.record.since("time", step.start_s, ("time", "angle"))
-        if push is not None and push.start_s >= step.start_s:  # a push is measured on its own
-            rows = rows[rows[:, 0] < push.start_s]
-        if len(rows) < 3:
-            return None
-        t = rows[:, 0] - step.start_s
-        q = np.degrees(rows[:, 1])
-        try:
-            return step_info(t, q, step.target_deg, step.initial_deg)
-        except Exception:  # a metric must never take the UI down
-            return None
-
-    def disturbance_metrics(self) -> dict | None:
-        """Peak deviation and recovery time of the last push of this run, or None (no push)."""
-        push = self._push
-        if push is None:
-            return None
-        _, rows = self.record.since("time", push.start_s, ("time", "angle"))
-        if len(rows) < 2:
-            return None
-        try:
-            return disturbance_info(rows[:, 0], np.degrees(rows[:, 1]), push.start_s, push.end_s,
-                                    push.reference_deg)
-        except Exception:  # a metric must never take the UI down
-            return None
-
-    def wait_for(self, predicate: Callable[[LabStatus], bool], timeout: float = 10.0) -> bool:
-        """Block until ``predicate(status)`` holds (True) or ``timeout`` wall seconds pass."""
-        end = time.perf_counter() + timeout
-        while time.perf_counter() < end:
-            if predicate(self._status):
-                return True
-            time.sleep(0.005)
-        return predicate(self._status)
 
     def flush(self, timeout: float = 5.0) -> bool:
         """Wait until every command queued so far has been applied and its status published."""
@@ -679,17 +730,20 @@ class LoopGroup:
     per turn, so the others keep real time meanwhile.
     """
 
-    def __init__(self, tick_s: float = 0.005):
+    def __init__(self, tick_s: float = 0.005, thread: bool = True):
+        """``thread=False``: no thread of its own; the owner calls :meth:`turn` (the loop process)."""
         self.tick_s = tick_s
         self._loops: list[LabLoop] = []
         self._lock = threading.Lock()  # held while a loop is stepped: remove() waits for it
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="armlab-sim-group", daemon=True)
-        self._thread.start()
+        self._thread = None
+        if thread:
+            self._thread = threading.Thread(target=self._run, name="armlab-sim-group", daemon=True)
+            self._thread.start()
 
     @property
     def alive(self) -> bool:
-        return self._thread.is_alive()
+        return self._thread.is_alive() if self._thread is not None else not self._stop.is_set()
 
     def __len__(self) -> int:
         return len(self._loops)
@@ -706,19 +760,25 @@ class LoopGroup:
 
     def stop(self, timeout: float = 5.0) -> None:
         self._stop.set()
-        self._thread.join(timeout)
+        if self._thread is not None:
+            self._thread.join(timeout)
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            busy = False
-            for loop in list(self._loops):
-                with self._lock:
-                    if loop not in self._loops:
-                        continue  # removed meanwhile
-                    try:
-                        loop.work()
-                    except Exception as exc:  # that session pauses with the reason; the rest run on
-                        loop._fail("Simulation error", f"{type(exc).__name__}: {exc}", exc)
-                    busy = busy or bool(loop._trial_left)
-                time.sleep(0)  # let GUI callbacks and the pump in between sessions
+            busy = self.turn()
             self._stop.wait(0.0 if busy else self.tick_s)
+
+    def turn(self) -> bool:
+        """Step every loop once (what is due); whether one is busy with a trial (no rest then)."""
+        busy = False
+        for loop in list(self._loops):
+            with self._lock:
+                if loop not in self._loops:
+                    continue  # removed meanwhile
+                try:
+                    loop.work()
+                except Exception as exc:  # that session pauses with the reason; the rest run on
+                    loop._fail("Simulation error", f"{type(exc).__name__}: {exc}", exc)
+                busy = busy or bool(loop._trial_left)
+            time.sleep(0)  # let GUI callbacks and the pump in between sessions
+        return busy

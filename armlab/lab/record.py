@@ -20,6 +20,7 @@ class RunRecord:
         self._buf = np.empty((capacity, len(self.columns)))
         self._start = 0  # index of the oldest row in the ring
         self._count = 0
+        self.appended = 0  # rows appended since the last clear(), those dropped out included
         self.generation = 0  # increases at every clear(): which run the rows belong to
         self._lock = threading.RLock()
 
@@ -39,6 +40,26 @@ class RunRecord:
                 self._count += 1
             else:
                 self._start = (self._start + 1) % cap
+            self.appended += 1
+
+    def extend(self, rows: np.ndarray) -> None:
+        """Append ``rows`` (n, len(columns)) in order, as n appends would."""
+        with self._lock:
+            cap, total = self.capacity, len(rows)
+            rows = rows[-cap:]
+            n = len(rows)
+            i = (self._start + self._count + np.arange(n)) % cap
+            self._buf[i] = rows
+            over = max(0, self._count + n - cap)
+            self._count = min(cap, self._count + n)
+            self._start = (self._start + over) % cap
+            self.appended += total
+
+    def newer_than(self, appended: int) -> np.ndarray:
+        """A copy of the rows appended after the first ``appended`` of this run (those still
+        kept), oldest first: what a mirror of this record has not seen yet."""
+        with self._lock:
+            return self.rows(min(self._count, max(0, self.appended - appended)))
 
     def clear(self, columns: list[str] | None = None) -> None:
         with self._lock:
@@ -48,6 +69,7 @@ class RunRecord:
                 self._buf = np.empty((self.capacity, len(self.columns)))
             self._start = 0
             self._count = 0
+            self.appended = 0
             self.generation += 1
 
     def _order(self, last: int | None = None) -> np.ndarray:
