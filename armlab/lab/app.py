@@ -15,6 +15,7 @@ the run record.
 
 from __future__ import annotations
 
+import gc
 import queue
 import secrets
 import sys
@@ -257,6 +258,10 @@ class LabApp:
                 return
             t0 = time.perf_counter()
             self._build(client)
+            # A built page is long-lived: out of the collector's sight, a full collection no longer
+            # walks 40 pages' objects while every tab waits (measured: gen-2 pauses of 55–250 ms
+            # in the pump at 40 sandboxes). A closed page's cycles are collected by the trim.
+            gc.freeze()
             self._stop.wait(BUILD_REST * (time.perf_counter() - t0))
 
     def _build(self, client: viser.ClientHandle) -> None:

@@ -23,6 +23,8 @@ def release_freed_memory() -> None:
     closed session — not a leak (the sessions are gone) but glibc keeping the freed MuJoCo and
     record buffers in its per-thread arenas; with it, ~0.04 MB.
     """
+    gc.unfreeze()  # what the lab froze (its pages) is looked at again: a closed page's cycles go
     gc.collect()
+    gc.freeze()
     if _TRIM is not None:
         _TRIM(0)
