@@ -11,6 +11,7 @@ import time
 
 from . import params as P
 from .controllers import CONTROLLERS
+from .lab import ENGINES
 from .plant import ModelError
 
 EXIT_USAGE = 2
@@ -160,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="load the browser lab with N websocket tabs (see python -m armlab.harness.load)")
     bench.add_argument("--mode", choices=("shared", "sandbox"), default="shared",
                        help="with --clients: one shared arm, or a session per tab")
-    bench.add_argument("--engine", choices=("process", "group", "threads"), default="process",
+    bench.add_argument("--engine", choices=ENGINES, default="process",
                        help="with --clients --mode sandbox: the arms in a loop process (default), on "
                             "one thread of the lab's process, or a thread each")
     bench.add_argument("--seconds", type=float, default=None,

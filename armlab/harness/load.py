@@ -26,6 +26,8 @@ import sys
 import threading
 import time
 
+from ..lab import ENGINES
+
 WARMUP_S = 3.0
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the checkout
 
@@ -251,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--controller", default="epc")
     ap.add_argument("--max-sessions", type=int, default=None)
-    ap.add_argument("--engine", choices=("process", "group", "threads"), default="process",
+    ap.add_argument("--engine", choices=ENGINES, default="process",
                     help="sandbox: the arms in a loop process of their own (default), on one thread "
                          "of the lab's process, or a thread each")
     ap.add_argument("--json", action="store_true")

@@ -29,7 +29,7 @@ import rich
 import viser
 
 from ..plant import load_model
-from . import viser_speedup
+from . import ENGINES, viser_speedup
 from .backlog import MAX_BACKLOG_BYTES, unsent_bytes
 from .loop import LabLoop, LoopGroup
 from .loop_host import LoopHost
@@ -49,9 +49,6 @@ SANDBOX_PLOT_EVERY = 2  # 10 Hz
 SANDBOX_TEXT_EVERY = 8  # 2.5 Hz: metrics are recomputed from the run at each text update
 SANDBOX_PLOT_POINTS = 500  # a whole run's points (the live window has plots.LIVE_POINTS)
 SANDBOX_TICK_S = 0.005  # the loop group's turn: every session's commands and steps each 5 ms (10 ms: no less CPU)
-# sandbox: every loop in the loop process (the lab's process then only draws: two cores, not one),
-# all on one thread of this process (measured cheaper than threads), or a thread each
-ENGINES = ("process", "group", "threads")
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 MODES = ("shared", "sandbox", "present")
 ONE_ARM = ROOM_MODES  # one session on the server's GUI and scene

@@ -9,6 +9,8 @@ import socket
 import sys
 import threading
 
+from . import ENGINES
+
 LOOPBACK_NAMES = ("localhost",)
 DEFAULT_PORT = 8080
 
@@ -56,6 +58,9 @@ def register_cli(subparsers) -> None:
                    help="shared: one arm every browser sees and controls (default); "
                         "sandbox: every browser tab its own arm, controls and plots; "
                         "present: one arm everyone watches, steered from the presenter's link")
+    p.add_argument("--engine", choices=ENGINES, default="process",
+                   help="sandbox: where the arms run — a loop process of their own (default: the lab "
+                        "then has two cores), one thread of the lab's process, or a thread each")
     p.add_argument("--max-sessions", type=int, default=40,
                    help="sandbox mode: tabs served at once; the next one is told the lab is full (default 40)")
     p.add_argument("--paused", action="store_true",
@@ -86,7 +91,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         return _fail(port_taken_message(asked))
     port = DEFAULT_PORT if asked is None else asked
     app = LabApp(host=args.host, port=port, values=values, controller=controller, model_path=args.model,
-                 mode=args.mode, max_sessions=args.max_sessions, autoplay=not args.paused)
+                 mode=args.mode, max_sessions=args.max_sessions, autoplay=not args.paused,
+                 engine=args.engine)
     if port and app.port != port:  # viser moves to the next free port by itself
         if asked:  # taken between our check and viser's bind
             app.stop()
