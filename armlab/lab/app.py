@@ -49,6 +49,9 @@ SANDBOX_PLOT_EVERY = 2  # 10 Hz
 SANDBOX_TEXT_EVERY = 8  # 2.5 Hz: metrics are recomputed from the run at each text update
 SANDBOX_PLOT_POINTS = 500  # a whole run's points (the live window has plots.LIVE_POINTS)
 SANDBOX_TICK_S = 0.005  # the loop group's turn: every session's commands and steps each 5 ms (10 ms: no less CPU)
+# the loop process's turn: there the turns' own cost shows (its CPU is the arms' alone): 10 ms
+# took 0.94x the CPU of 5 ms for 40 arms, and the pages draw at 20 Hz from 50 Hz news anyway
+PROCESS_TICK_S = 0.010
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 MODES = ("shared", "sandbox", "present")
 ONE_ARM = ROOM_MODES  # one session on the server's GUI and scene
@@ -108,7 +111,7 @@ class LabApp:
         self.engine = engine
         self.group: LoopGroup | LoopHost | None = None
         if mode == "sandbox" and engine != "threads":
-            self.group = LoopHost(SANDBOX_TICK_S) if engine == "process" else LoopGroup(SANDBOX_TICK_S)
+            self.group = LoopHost(PROCESS_TICK_S) if engine == "process" else LoopGroup(SANDBOX_TICK_S)
         loop = LabLoop(values, controller, model_path) if mode in ONE_ARM else None
         # present mode: the presenter's link carries this; no page is ever sent it
         self.token = secrets.token_urlsafe(16) if mode == "present" else None
@@ -270,7 +273,7 @@ class LabApp:
             try:
                 values, controller, model_path = self._defaults
                 if isinstance(self.group, LoopHost):
-                    loop = self.group.new_loop(values, controller, model_path, SANDBOX_TICK_S)
+                    loop = self.group.new_loop(values, controller, model_path)
                 else:
                     loop = LabLoop(values, controller, model_path, tick_s=SANDBOX_TICK_S)
                 session = LabSession(client, loop, self.model, self.index, STATIC_DIR,
