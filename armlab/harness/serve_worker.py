@@ -35,6 +35,11 @@ from armlab.lab.backlog import MAX_BACKLOG_BYTES, unsent_bytes  # noqa: E402
 from armlab.lab.loop import LabLoop  # noqa: E402
 from armlab.lab.program import TargetProgram  # noqa: E402
 
+try:  # a tree whose pump wakes viser's loop once a pass (armlab.lab.wake); else a window each
+    from armlab.lab.wake import Wakes  # noqa: E402
+except ImportError:
+    Wakes = None
+
 TICK_S = 0.005  # a replayed status every 5 ms of simulated (and wall) time, as a sandbox loop publishes
 OFFSET_TICKS = 53  # session i starts i·53 ticks (0.265 s) further into the trajectory
 
@@ -143,13 +148,16 @@ def own_pump(app, sessions, kind: str, stop: threading.Event, profile) -> None:
                                      "text": lab_app.SANDBOX_TEXT_EVERY}[kind]
     period, next_t = 1.0 / hz, time.perf_counter()
     draw = {"scene": "draw_scene", "plots": "draw_plots", "text": "draw_text"}[kind]
+    wakes = Wakes() if Wakes is not None else None
     while not stop.is_set():
         for cid, s in sessions.items():
             if unsent_bytes(app.server, cid) > MAX_BACKLOG_BYTES:
                 s.skipped += 1
                 continue
-            with s.target.atomic():
+            with (wakes.window(s.target) if wakes is not None else s.target.atomic()):
                 getattr(s, draw)()
+        if wakes is not None:
+            wakes.wake()
         next_t += period
         delay = next_t - time.perf_counter()
         if delay < -period:
@@ -169,8 +177,8 @@ def app_pump(app, profile) -> None:
 
 def measure(app, sessions, feeder, counting, kind: str, seconds: float, profile_path) -> dict:
     viser_ident = viser_thread_ident(app)
-    pump_prof = cProfile.Profile() if profile_path else None
-    viser_prof = cProfile.Profile() if profile_path else None
+    pump_prof = cProfile.Profile(time.thread_time) if profile_path else None  # CPU, not GIL waits
+    viser_prof = cProfile.Profile(time.thread_time) if profile_path else None
     stop = threading.Event()
     if kind == "app":
         app._stop.clear()

@@ -33,6 +33,7 @@ from .backlog import MAX_BACKLOG_BYTES, unsent_bytes
 from .loop import LabLoop, LoopGroup
 from .roles import ROOM_MODES, Room
 from .session import LabSession
+from .wake import Wakes
 
 # Every frame and refresh is bytes on each tab's network (a classroom's Wi-Fi carries them all)
 # and CPU under the one GIL: the rates are what looks smooth, not more (armlab.harness.load).
@@ -316,6 +317,7 @@ class LabApp:
         text_every = TEXT_EVERY if shared else SANDBOX_TEXT_EVERY
         next_t = time.perf_counter()
         n = 0
+        wakes = Wakes()  # every tab's window of a pass released by one wake-up of viser's loop
         while not self._stop.is_set():
             for cid, session in self.sessions().items():
                 if self._stop.is_set():  # a pass over many tabs on a busy machine: stop() waits for no more
@@ -330,7 +332,7 @@ class LabApp:
                 try:
                     # one window per session and pass: each message outside it wakes viser's
                     # event loop on its own (measured: most of the pump's cost at 16 tabs)
-                    with session.target.atomic():
+                    with wakes.window(session.target):
                         session.draw_scene()
                         if n % plot_every == 0 or owed:
                             session.draw_plots()
@@ -339,6 +341,7 @@ class LabApp:
                 except Exception as exc:  # a drawing problem (or a tab just gone) must not stop the lab
                     if not session.closed:
                         print(f"armlab lab: redraw failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+            wakes.wake()
             n += 1
             next_t += period
             delay = next_t - time.perf_counter()

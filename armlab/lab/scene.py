@@ -57,17 +57,21 @@ def _capsule_mesh(radius: float, half_length: float, n_lat: int = 16, n_lon: int
 
 
 def _set_pose(h, position: np.ndarray, wxyz: np.ndarray) -> None:
-    """``h.position, h.wxyz = position, wxyz`` for a node known to have moved, as viser's own
-    setters queue it but without their cast and closeness test (measured: 30 µs a setter, most
-    of a frame's cost when forty tabs are drawn under one GIL)."""
+    """``h.position, h.wxyz = position, wxyz`` as viser's setters queue them but without their
+    cast and closeness test (measured: 30 µs a setter, most of a frame's cost when forty tabs
+    are drawn under one GIL), and only the part that changed: a forearm turning about its own
+    origin sends its orientation alone."""
     impl = getattr(h, "_impl", None)
     if impl is None or not hasattr(impl.api, "_queue_scene_message"):  # another viser: the public way
         h.position, h.wxyz = position, wxyz
         return
-    impl.position[:] = position
-    impl.wxyz[:] = wxyz
-    impl.api._queue_scene_message(viser_messages.SetPositionMessage(impl.name, tuple(map(float, position))))
-    impl.api._queue_scene_message(viser_messages.SetOrientationMessage(impl.name, tuple(map(float, wxyz))))
+    pos, quat = position.tolist(), wxyz.tolist()
+    if pos != impl.position.tolist():
+        impl.position[:] = pos
+        impl.api._queue_scene_message(viser_messages.SetPositionMessage(impl.name, tuple(pos)))
+    if quat != impl.wxyz.tolist():
+        impl.wxyz[:] = quat
+        impl.api._queue_scene_message(viser_messages.SetOrientationMessage(impl.name, tuple(quat)))
 
 
 def _set_points(h, points: np.ndarray) -> None:
@@ -353,7 +357,8 @@ class MujocoScene:
                             h.visible = payload_visible
                             if hasattr(h, "color"):
                                 h.color = UNKNOWN_PAYLOAD_RGB if payload_unknown else _rgb(rgba)
-        self.server.flush()
+        # no server.flush(): it only shortens viser's 1/60 s pause after a window, and frames
+        # come 50 ms apart; it cost a wake-up of viser's loop (a syscall) per frame
         return moved
 
     def _tendon_path(self, t: int) -> np.ndarray:

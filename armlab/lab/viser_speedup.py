@@ -1,11 +1,21 @@
-"""One measured speed-up of viser 1.1.1's handle creation, applied at import (viser's files untouched).
+"""Two measured speed-ups of viser 1.1.1, applied by :func:`apply` (viser's files untouched).
 
-Every GUI element and scene node viser creates resolves its property types with
+*Handle creation.* Every GUI element and scene node viser creates resolves its property types with
 ``typing.get_type_hints`` once per *handle* (a ``cached_property`` on the instance): measured
 0.2 ms a handle, ~15 ms of the ~70 ms a sandbox session takes to build (69 handles), all of it
 recomputing the same few dictionaries. Here the dictionary is computed once per property class
-and shared, read-only, as viser uses it. Applied only to viser 1.1.1 with the attribute as
-expected; otherwise nothing changes.
+and shared, read-only, as viser uses it.
+
+*Serializing what a frame sends.* viser's event loop turns every message of a window into a
+dict with ``Message.as_serializable_dict``, which walks each field against its type hint
+(``typing.get_origin``/``get_args``, ``dataclasses.is_dataclass`` per value): measured a quarter
+of that thread's CPU per scene frame and a third per plot refresh at 20 sandbox tabs. The few
+messages a running lab sends many times a second (a pose, a scene node's or a GUI element's
+property update) get a direct version that builds the same dict (and extracts the same binary
+buffers) when every value is of a plain type (str, int, float, bool, None, a C-contiguous
+numpy array, tuples, lists and dicts of them), and hands anything else to viser's own.
+
+Both apply only to viser 1.1.1 with its attributes as expected; otherwise nothing changes.
 """
 
 from __future__ import annotations
@@ -13,6 +23,7 @@ from __future__ import annotations
 from functools import cached_property
 from typing import get_type_hints
 
+import numpy as np
 import viser
 
 CHECKED_VISER = "1.1.1"
@@ -28,6 +39,12 @@ def _class_prop_hints(self) -> dict:
 
 
 def apply() -> bool:
+    """Both speed-ups; True if the handle one is applied (viser 1.1.1 as checked)."""
+    apply_serializers()
+    return _apply_hints()
+
+
+def _apply_hints() -> bool:
     """Share the property hints per class; True if applied (viser 1.1.1 as checked)."""
     try:
         from viser._assignable_props_api import AssignablePropsBase
@@ -37,4 +54,97 @@ def apply() -> bool:
     if viser.__version__ != CHECKED_VISER or not isinstance(current, cached_property):
         return isinstance(current, property) and current.fget is _class_prop_hints
     AssignablePropsBase._prop_hints = property(_class_prop_hints, doc=current.__doc__)
+    return True
+
+
+# --- serializing ------------------------------------------------------------------------------------
+# message class name → its wire fields as viser 1.1.1 declares them, and which of them hold one
+# tuple of floats (a pose); the others are a str or a dict of values typed Any
+FAST_MESSAGES = {
+    "SetPositionMessage": (("name", "position", "owner"), "position"),
+    "SetOrientationMessage": (("name", "wxyz", "owner"), "wxyz"),
+    "GuiUpdateMessage": (("uuid", "updates"), None),
+    "SceneNodeUpdateMessage": (("name", "updates", "owner"), None),
+}
+_PLAIN = frozenset((str, int, float, bool, type(None)))
+_FALLBACK = object()
+
+
+def _plain(v, buffers):
+    """``v`` as viser's serializer has a value typed Any, or _FALLBACK for a type it is left to."""
+    t = type(v)
+    if t in _PLAIN:
+        return v
+    if t is np.ndarray and v.flags.c_contiguous:
+        if buffers is None:
+            return v.data
+        buffers.append(v.data)
+        return {"__binary_index": len(buffers) - 1, "dtype": v.dtype.str}
+    if t is tuple or t is list:
+        out = [_plain(x, buffers) for x in v]
+        if any(x is _FALLBACK for x in out):
+            return _FALLBACK
+        return tuple(out) if t is tuple else out
+    if t is dict:
+        out = {k: _plain(x, buffers) for k, x in v.items()}
+        return _FALLBACK if any(x is _FALLBACK for x in out.values()) else out
+    return _FALLBACK
+
+
+def _fast_serializer(cls, fields: tuple[str, ...], floats: str | None, slow):
+    name = cls.__name__
+
+    def as_serializable_dict(self, binary_buffers=None):
+        d = self.__dict__
+        try:
+            values = [d[f] for f in fields]
+        except KeyError:  # a field not set on the instance (a class default): viser's way
+            return slow(self, binary_buffers)
+        out = {}
+        for f, v in zip(fields, values):
+            if f == floats:
+                if type(v) is not tuple or any(type(x) is not float for x in v):
+                    break
+                out[f] = v
+            elif type(v) is str:
+                out[f] = v
+            elif type(v) is dict:
+                mark = len(binary_buffers) if binary_buffers is not None else 0
+                plain = _plain(v, binary_buffers)
+                if plain is _FALLBACK:
+                    if binary_buffers is not None:
+                        del binary_buffers[mark:]  # viser's own extracts them again
+                    break
+                out[f] = plain
+            else:
+                break
+        else:
+            out["type"] = name
+            return out
+        return slow(self, binary_buffers)
+
+    as_serializable_dict.__doc__ = f"{name} as viser's serializer has it, without its type walk."
+    as_serializable_dict.armlab_fast = True
+    return as_serializable_dict
+
+
+def apply_serializers() -> bool:
+    """Install the direct serializers on viser 1.1.1's hot messages; True if installed."""
+    try:
+        from viser import _messages as vm
+        from viser.infra._messages import Message, wire_field_names
+    except ImportError:
+        return False
+    if viser.__version__ != CHECKED_VISER:
+        return False
+    slow = Message.as_serializable_dict
+    classes = {n: getattr(vm, n, None) for n in FAST_MESSAGES}
+    if any(c is None or wire_field_names(c) != FAST_MESSAGES[n][0]
+           or "as_serializable_dict" in c.__dict__ and not getattr(c.__dict__["as_serializable_dict"], "armlab_fast", False)
+           for n, c in classes.items()):
+        return False  # not the layout checked: viser's own serializer everywhere
+    for n, c in classes.items():
+        if "as_serializable_dict" not in c.__dict__:
+            fields, floats = FAST_MESSAGES[n]
+            c.as_serializable_dict = _fast_serializer(c, fields, floats, slow)
     return True
