@@ -129,12 +129,14 @@ class LivePlots:
             return
         shown = tuple((r.key, r.name, r.colour) for r in runs)
         rows = _thinned(columns, rows, min(self.max_points, LIVE_POINTS) if live else self.max_points)
-        for key, (_, curves) in CHARTS.items():
-            data = self._chart_data(curves, columns, rows, runs)
-            if shown != self._runs_shown:
+        charts = {key: self._chart_data(curves, columns, rows, runs) for key, (_, curves) in CHARTS.items()}
+        if shown != self._runs_shown:
+            for key, data in charts.items():
                 self._rebuild(key, data, runs)
-            else:
-                send_data(self.handles[key], data)
+        else:  # every chart's series put in wire form together: one numpy pass, not one per series
+            wired = iter(wire_arrays([d for data in charts.values() for d in data]))
+            for key, data in charts.items():
+                _send_wired(self.handles[key], tuple(next(wired) for _ in data))
         self._runs_shown = shown
 
     def _chart_data(self, curves, columns: list[str], rows: np.ndarray, runs=()) -> tuple | None:
@@ -215,12 +217,34 @@ def wire_array(y: np.ndarray) -> np.ndarray:
     return y.astype(np.float32)
 
 
+def wire_arrays(series: list[np.ndarray]) -> list[np.ndarray]:
+    """:func:`wire_array` of each series, computed for all at once when they have one length
+    (a refresh's charts all share one x): a handful of numpy calls instead of a handful per series."""
+    if not series or len({len(y) for y in series}) != 1 or not len(series[0]):
+        return [wire_array(y) for y in series]
+    m = np.stack([np.asarray(y, dtype=float) for y in series])
+    whole = np.isfinite(m).all(axis=1) & (np.rint(m) == m).all(axis=1)
+    out = list(m.astype(np.float32))  # each a contiguous row of one block
+    if whole.any():
+        lo, hi = m.min(axis=1), m.max(axis=1)
+        for i in np.flatnonzero(whole).tolist():
+            if lo[i] >= 0 and hi[i] <= 255:
+                out[i] = m[i].astype(np.uint8)
+            elif lo[i] >= -32768 and hi[i] <= 32767:
+                out[i] = m[i].astype(np.int16)
+    return out
+
+
 def send_data(handle: viser.GuiUplotHandle, data: tuple) -> None:
-    """Assign a chart's data in its wire form. viser's ``handle.data = ...`` casts every array to
-    float64 (twice the bytes, or eight times); its client makes any typed array of the dtype
-    sent, which uPlot reads alike, so the props are set and the update queued as viser's own
-    setter does, uncast."""
-    wired = tuple(wire_array(d) for d in data)
+    """Assign a chart's data in its wire form (:func:`wire_array`)."""
+    _send_wired(handle, tuple(wire_array(d) for d in data))
+
+
+def _send_wired(handle: viser.GuiUplotHandle, wired: tuple) -> None:
+    """Assign a chart's data already in wire form. viser's ``handle.data = ...`` casts every
+    array to float64 (twice the bytes, or eight times); its client makes any typed array of the
+    dtype sent, which uPlot reads alike, so the props are set and the update queued as viser's
+    own setter does, uncast."""
     impl = getattr(handle, "_impl", None)
     if impl is None or not hasattr(handle, "_queue_update"):  # another viser: the public (float64) way
         handle.data = wired

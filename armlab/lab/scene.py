@@ -32,10 +32,13 @@ ARC_POINTS = 12  # points on each arc around a wrapping geom
 STILL_RAD = 3e-4  # a joint moving less than this (0.017°, 0.1 mm at the hand) since the last frame is not redrawn
 
 
+_REST, _SPAN = REST_RGB.tolist(), (ACTIVE_RGB - REST_RGB).tolist()  # as floats: drawn twice a frame
+
+
 def activation_rgb(a: float) -> tuple[int, int, int]:
     """MuJoCo viewer colour of a muscle at activation ``a`` ∈ [0, 1], as 0–255 RGB."""
     a = min(1.0, max(0.0, a))
-    return tuple(int(round(255 * c)) for c in REST_RGB + a * (ACTIVE_RGB - REST_RGB))
+    return tuple(round(255 * (r + a * d)) for r, d in zip(_REST, _SPAN))
 
 
 def _capsule_mesh(radius: float, half_length: float, n_lat: int = 16, n_lon: int = 24):
@@ -139,6 +142,8 @@ class MujocoScene:
         self._posed_static = False
         self._ghost_at: float | None = None  # the target angle the ghost is posed at
         self._reach_geoms = [g for g in self.geoms if int(model.geom_bodyid[g]) in self.ghosts]
+        # each tendon and where its muscle's activation is in a snapshot (None: not a muscle's)
+        self._activation_of = [(t, index.tendons.index(t) if t in index.tendons else None) for t in self.tendons]
         self._add_dial()
         self.frame_camera()
         self._drag_frame = self._hinge_frame()
@@ -304,8 +309,7 @@ class MujocoScene:
         the wire. Returns whether the arm itself was redrawn (a scene frame)."""
         m, d, g = self.model, self.data, self.ghost_data
         moved = self._drawn_angle is None or abs(angle_rad - self._drawn_angle) >= STILL_RAD
-        tints = {t: activation_rgb(activations[self.index.tendons.index(t)] if t in self.index.tendons else 0.0)
-                 for t in self.tendons}
+        tints = {t: activation_rgb(activations[k] if k is not None else 0.0) for t, k in self._activation_of}
         retint = tints != self._tendon_rgb
         payload = (payload_visible, payload_unknown) != self._payload_visible
         if not (moved or retint or payload or target_rad != self._ghost_at):
@@ -337,8 +341,10 @@ class MujocoScene:
             for t, h in self.tendons.items():
                 if moved:
                     pts = self._tendon_path(t)
-                    _set_points(h, np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32))
-                    origin = tuple(float(v) for v in pts[0])  # the origin end: it names the muscle
+                    segments = np.empty((len(pts) - 1, 2, 3), np.float32)  # (a, b) per segment
+                    segments[:, 0], segments[:, 1] = pts[:-1], pts[1:]
+                    _set_points(h, segments)
+                    origin = tuple(pts[0].tolist())  # the origin end: it names the muscle
                     if origin != self._label_at.get(t):
                         self._label_at[t] = origin
                         self.tendon_labels[t].position = origin
@@ -366,38 +372,41 @@ class MujocoScene:
         d = self.data
         adr, num = int(d.ten_wrapadr[t]), int(d.ten_wrapnum[t])
         xs = d.wrap_xpos.reshape(-1, 3)[adr:adr + num]
-        objs = d.wrap_obj.reshape(-1)[adr:adr + num]  # (n, 2) in MuJoCo 4: flatten like wrap_xpos
-        path = []
+        objs = d.wrap_obj.reshape(-1)[adr:adr + num].tolist()  # (n, 2) in MuJoCo 4: flatten like wrap_xpos
+        pieces = []
         for i in range(num):
             if objs[i] == -2:  # pulley: a break in the path; keep drawing the next branch
                 continue
-            path.append(xs[i])
+            pieces.append(xs[i:i + 1])
             if i + 1 < num and objs[i] >= 0 and objs[i + 1] == objs[i]:
-                path += self._arc(int(objs[i]), xs[i], xs[i + 1])
+                pieces.append(self._arc(objs[i], xs[i], xs[i + 1]))
+        path = np.concatenate(pieces) if pieces else np.empty((0, 3))
         if len(path) < 2:
-            path = [d.xpos[0], d.xpos[0]]
-        return _fixed_length(np.asarray(path), TENDON_POINTS)
+            path = np.stack([d.xpos[0], d.xpos[0]])
+        return _fixed_length(path, TENDON_POINTS)
 
-    def _arc(self, geom: int, p0: np.ndarray, p1: np.ndarray) -> list[np.ndarray]:
-        """Points strictly between p0 and p1 along the surface of a wrapping sphere or cylinder."""
+    def _arc(self, geom: int, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+        """(k, 3) points strictly between p0 and p1 along the surface of a wrapping sphere or
+        cylinder (k = ARC_POINTS, or 0 where the two coincide on a sphere)."""
         d = self.data
         c, R = d.geom_xpos[geom], d.geom_xmat[geom].reshape(3, 3)
         a, b = R.T @ (p0 - c), R.T @ (p1 - c)
         s = _ARC_S
         if self.model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER:  # angle around the axis, height along it
-            ra, rb = np.hypot(a[0], a[1]), np.hypot(b[0], b[1])
-            ta, tb = math.atan2(a[1], a[0]), math.atan2(b[1], b[0])
+            (ax, ay, az), (bx, by, bz) = a.tolist(), b.tolist()
+            ra, rb = math.hypot(ax, ay), math.hypot(bx, by)
+            ta, tb = math.atan2(ay, ax), math.atan2(by, bx)
             dt = (tb - ta + math.pi) % (2 * math.pi) - math.pi  # the short way round
             th, r = ta + s * dt, ra + s * (rb - ra)
-            local = np.concatenate([r * np.cos(th), r * np.sin(th), a[2] + s * (b[2] - a[2])], axis=1)
+            local = np.concatenate([r * np.cos(th), r * np.sin(th), az + s * (bz - az)], axis=1)
         else:
             na, nb = np.linalg.norm(a), np.linalg.norm(b)
             omega = math.acos(float(np.clip(np.dot(a, b) / (na * nb + 1e-12), -1, 1)))
             if omega < 1e-6:
-                return []
+                return np.empty((0, 3))
             v = (np.sin((1 - s) * omega) * (a / na) + np.sin(s * omega) * (b / nb)) / math.sin(omega)
             local = v * (na + s * (nb - na))
-        return list(c + local @ R.T)
+        return c + local @ R.T
 
 
 _ARC_S = np.linspace(0, 1, ARC_POINTS + 2)[1:-1, None]  # (ARC_POINTS, 1): where along an arc
@@ -412,7 +421,9 @@ def _nice(x: float) -> float:
 def _fixed_length(path: np.ndarray, n: int) -> np.ndarray:
     """Exactly ``n`` points: short paths padded with their end point (zero-length segments draw
     nothing), long ones resampled evenly by length."""
-    if len(path) <= n:
+    if len(path) == n:
+        return path
+    if len(path) < n:
         return np.concatenate([path, np.repeat(path[-1:], n - len(path), axis=0)])
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])

@@ -6,6 +6,12 @@
 recomputing the same few dictionaries. Here the dictionary is computed once per property class
 and shared, read-only, as viser uses it.
 
+*Casting an assigned property.* Every assignment to a handle's property (a markdown's content,
+a button's label) runs ``_cast_value_recursive``, which compares the property's type hint with
+``npt.NDArray[np.float16]`` and three more — each built anew by subscripting at every call
+(typing's substitution machinery: measured a third of a text update's CPU in the pump). Here
+the four are built once; the comparisons and casts are viser's.
+
 *Serializing what a frame sends.* viser's event loop turns every message of a window into a
 dict with ``Message.as_serializable_dict``, which walks each field against its type hint
 (``typing.get_origin``/``get_args``, ``dataclasses.is_dataclass`` per value): measured a quarter
@@ -39,9 +45,52 @@ def _class_prop_hints(self) -> dict:
 
 
 def apply() -> bool:
-    """Both speed-ups; True if the handle one is applied (viser 1.1.1 as checked)."""
+    """Every speed-up; True if the handle one is applied (viser 1.1.1 as checked)."""
     apply_serializers()
+    _apply_cast()
     return _apply_hints()
+
+
+_ARRAY_HINTS = None  # npt.NDArray[float16, float32, float64, uint8], built once by _apply_cast
+_colors_to_uint8 = None  # viser's, bound by _apply_cast
+
+
+def _cast_value_recursive(self, hint, value, prop_name: str):
+    """viser 1.1.1's ``AssignablePropsBase._cast_value_recursive`` with its hints built once."""
+    f16, f32, f64, u8 = _ARRAY_HINTS
+    if hint == f16:
+        return np.asarray(value).astype(np.float16)
+    elif hint == f32:
+        return np.asarray(value).astype(np.float32)
+    elif hint == f64:
+        return np.asarray(value).astype(np.float64)
+    elif hint == u8 and "color" in prop_name:
+        return _colors_to_uint8(value)
+    if isinstance(value, np.ndarray):
+        return value
+    if (isinstance(value, tuple) and hasattr(hint, "__origin__") and hint.__origin__ is tuple
+            and hasattr(hint, "__args__") and len(hint.__args__) == 2 and hint.__args__[1] is ...):
+        element_type = hint.__args__[0]
+        return tuple(self._cast_value_recursive(element_type, item, prop_name) for item in value)
+    return value
+
+
+def _apply_cast() -> bool:
+    global _ARRAY_HINTS, _colors_to_uint8
+    try:
+        import numpy.typing as npt
+        from viser._assignable_props_api import AssignablePropsBase, colors_to_uint8
+    except ImportError:
+        return False
+    current = AssignablePropsBase.__dict__.get("_cast_value_recursive")
+    if current is _cast_value_recursive:
+        return True
+    if viser.__version__ != CHECKED_VISER or current is None:
+        return False
+    _ARRAY_HINTS = tuple(npt.NDArray[t] for t in (np.float16, np.float32, np.float64, np.uint8))
+    _colors_to_uint8 = colors_to_uint8
+    AssignablePropsBase._cast_value_recursive = _cast_value_recursive
+    return True
 
 
 def _apply_hints() -> bool:
