@@ -53,6 +53,7 @@ def apply() -> bool:
 
 _ARRAY_HINTS = None  # npt.NDArray[float16, float32, float64, uint8], built once by _apply_cast
 _colors_to_uint8 = None  # viser's, bound by _apply_cast
+viser_cast = None  # viser's own _cast_value_recursive, kept by _apply_cast (the tests compare)
 
 
 def _cast_value_recursive(self, hint, value, prop_name: str):
@@ -76,7 +77,7 @@ def _cast_value_recursive(self, hint, value, prop_name: str):
 
 
 def _apply_cast() -> bool:
-    global _ARRAY_HINTS, _colors_to_uint8
+    global _ARRAY_HINTS, _colors_to_uint8, viser_cast
     try:
         import numpy.typing as npt
         from viser._assignable_props_api import AssignablePropsBase, colors_to_uint8
@@ -88,7 +89,7 @@ def _apply_cast() -> bool:
     if viser.__version__ != CHECKED_VISER or current is None:
         return False
     _ARRAY_HINTS = tuple(npt.NDArray[t] for t in (np.float16, np.float32, np.float64, np.uint8))
-    _colors_to_uint8 = colors_to_uint8
+    _colors_to_uint8, viser_cast = colors_to_uint8, current
     AssignablePropsBase._cast_value_recursive = _cast_value_recursive
     return True
 
