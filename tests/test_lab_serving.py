@@ -172,3 +172,27 @@ def test_a_forearm_turning_about_its_origin_sends_its_orientation_alone(server):
     assert "SetOrientationMessage" in poses
     assert ("SetPositionMessage" in poses) == (scene.data.xpos[forearm].tolist() != before)
     assert np.allclose(scene.bodies[forearm].wxyz, scene.data.xquat[forearm])  # the handle shows the pose
+
+
+@pytest.mark.parametrize("controller", ["epc", "epc-gsc"])  # without and with the PID's columns
+def test_the_live_charts_carry_what_the_per_chart_path_computes(server, controller):
+    from armlab import params as P
+    from armlab.lab.loop import LabLoop
+    from armlab.lab.plots import CHARTS, LIVE_POINTS, LivePlots, _thinned
+
+    loop = LabLoop(P.resolve({}), controller=controller)
+    loop._reset_run()
+    loop.set_program("steps", other_deg=30.0, period_s=1.0)
+    loop._drain()
+    loop._advance(2500)  # 2.5 s of steps: every curve moves
+    columns, rows = loop.record.table(1001)
+    plots = LivePlots(server)
+    plots.show(columns, rows, live=True)
+    thinned = _thinned(columns, rows, LIVE_POINTS)
+    for key, (_, curves) in CHARTS.items():
+        want = wire_arrays(list(plots._chart_data(curves, columns, thinned)))
+        got = plots.handles[key]._impl.props.data
+        assert len(got) == len(want) == 1 + len(curves)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype and np.array_equal(g, w, equal_nan=True), key
+    assert any(np.ptp(g) > 0 for g in plots.handles["angle"]._impl.props.data[1:])  # not all flat

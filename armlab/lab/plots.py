@@ -98,6 +98,8 @@ class LivePlots:
         self.max_points = max_points  # per series sent; fewer = less to encode per refresh
         self.handles: dict[str, viser.GuiUplotHandle] = {}
         self._runs_shown: tuple = ()  # (key, name, colour) of the kept runs the series carry
+        self._block_for: list[str] | None = None  # the record columns _block_plan was made for
+        self._block_plan: tuple = ()
         for key, (title, curves) in CHARTS.items():
             first = self._chart_data(curves, initial[0], _thinned(*initial, max_points)) if initial is not None else None
             self.handles[key] = self._add(key, first or tuple(np.zeros(2) for _ in range(1 + len(curves))))
@@ -129,6 +131,11 @@ class LivePlots:
             return
         shown = tuple((r.key, r.name, r.colour) for r in runs)
         rows = _thinned(columns, rows, min(self.max_points, LIVE_POINTS) if live else self.max_points)
+        if shown == self._runs_shown == ():  # the live run alone, many times a second: one block
+            wired = iter(_wire_block(self._live_block(columns, rows)))
+            for key, (_, curves) in CHARTS.items():
+                _send_wired(self.handles[key], tuple(next(wired) for _ in range(1 + len(curves))))
+            return
         charts = {key: self._chart_data(curves, columns, rows, runs) for key, (_, curves) in CHARTS.items()}
         if shown != self._runs_shown:
             for key, data in charts.items():
@@ -138,6 +145,23 @@ class LivePlots:
             for key, data in charts.items():
                 _send_wired(self.handles[key], tuple(next(wired) for _ in data))
         self._runs_shown = shown
+
+    def _live_block(self, columns: list[str], rows: np.ndarray) -> np.ndarray:
+        """Every chart's series with no kept run (x, then its curves; chart after chart) as one
+        (series, rows) float64 block, as :meth:`_chart_data` computes them one by one."""
+        if self._block_for != columns:  # which record column, scale and kind each series is
+            col = {c: i for i, c in enumerate(columns)}
+            series = [(col["time"], 1.0, False) if c is None else (col.get(c.column, -1), c.scale, c.flag)
+                      for _, curves in CHARTS.values() for c in (None, *curves)]
+            take = np.array([max(i, 0) for i, _, _ in series])
+            self._block_plan = (take, np.array([[k] for _, k, _ in series]),
+                                np.array([f for _, _, f in series]), np.array([i < 0 for i, _, _ in series]))
+            self._block_for = list(columns)
+        take, scale, flag, missing = self._block_plan
+        m = rows.T[take] * scale  # y · scale, as _live; x and unscaled curves times 1.0: unchanged
+        m[flag] = m[flag] > 0
+        m[missing] = 0.0
+        return m
 
     def _chart_data(self, curves, columns: list[str], rows: np.ndarray, runs=()) -> tuple | None:
         """One chart's arrays from ``rows`` (already :func:`_thinned`): x, kept runs, live curves."""
@@ -222,7 +246,11 @@ def wire_arrays(series: list[np.ndarray]) -> list[np.ndarray]:
     (a refresh's charts all share one x): a handful of numpy calls instead of a handful per series."""
     if not series or len({len(y) for y in series}) != 1 or not len(series[0]):
         return [wire_array(y) for y in series]
-    m = np.stack([np.asarray(y, dtype=float) for y in series])
+    return _wire_block(np.stack([np.asarray(y, dtype=float) for y in series]))
+
+
+def _wire_block(m: np.ndarray) -> list[np.ndarray]:
+    """:func:`wire_array` of each row of a (series, points) float64 block (points > 0)."""
     whole = np.isfinite(m).all(axis=1) & (np.rint(m) == m).all(axis=1)
     out = list(m.astype(np.float32))  # each a contiguous row of one block
     if whole.any():
