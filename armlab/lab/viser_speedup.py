@@ -117,11 +117,14 @@ FAST_MESSAGES = {
     "SceneNodeUpdateMessage": (("name", "updates", "owner"), None),
 }
 _PLAIN = frozenset((str, int, float, bool, type(None)))
-_FALLBACK = object()
+
+
+class _Fallback(Exception):
+    """A value of a type left to viser's own serializer."""
 
 
 def _plain(v, buffers):
-    """``v`` as viser's serializer has a value typed Any, or _FALLBACK for a type it is left to."""
+    """``v`` as viser's serializer has a value typed Any; raises _Fallback for any other type."""
     t = type(v)
     if t in _PLAIN:
         return v
@@ -130,15 +133,13 @@ def _plain(v, buffers):
             return v.data
         buffers.append(v.data)
         return {"__binary_index": len(buffers) - 1, "dtype": v.dtype.str}
-    if t is tuple or t is list:
-        out = [_plain(x, buffers) for x in v]
-        if any(x is _FALLBACK for x in out):
-            return _FALLBACK
-        return tuple(out) if t is tuple else out
+    if t is tuple:
+        return tuple([_plain(x, buffers) for x in v])
+    if t is list:
+        return [_plain(x, buffers) for x in v]
     if t is dict:
-        out = {k: _plain(x, buffers) for k, x in v.items()}
-        return _FALLBACK if any(x is _FALLBACK for x in out.values()) else out
-    return _FALLBACK
+        return {k: _plain(x, buffers) for k, x in v.items()}
+    raise _Fallback
 
 
 def _fast_serializer(cls, fields: tuple[str, ...], floats: str | None, slow):
@@ -146,32 +147,27 @@ def _fast_serializer(cls, fields: tuple[str, ...], floats: str | None, slow):
 
     def as_serializable_dict(self, binary_buffers=None):
         d = self.__dict__
-        try:
-            values = [d[f] for f in fields]
-        except KeyError:  # a field not set on the instance (a class default): viser's way
-            return slow(self, binary_buffers)
+        mark = len(binary_buffers) if binary_buffers is not None else 0
         out = {}
-        for f, v in zip(fields, values):
-            if f == floats:
-                if type(v) is not tuple or any(type(x) is not float for x in v):
-                    break
-                out[f] = v
-            elif type(v) is str:
-                out[f] = v
-            elif type(v) is dict:
-                mark = len(binary_buffers) if binary_buffers is not None else 0
-                plain = _plain(v, binary_buffers)
-                if plain is _FALLBACK:
-                    if binary_buffers is not None:
-                        del binary_buffers[mark:]  # viser's own extracts them again
-                    break
-                out[f] = plain
-            else:
-                break
-        else:
-            out["type"] = name
-            return out
-        return slow(self, binary_buffers)
+        try:
+            for f in fields:
+                v = d[f]
+                if f == floats:
+                    if type(v) is not tuple or any(type(x) is not float for x in v):
+                        raise _Fallback
+                    out[f] = v
+                elif type(v) is str:
+                    out[f] = v
+                elif type(v) is dict:
+                    out[f] = _plain(v, binary_buffers)
+                else:
+                    raise _Fallback
+        except (_Fallback, KeyError):  # KeyError: a field left at its class default
+            if binary_buffers is not None:
+                del binary_buffers[mark:]  # viser's own extracts them again
+            return slow(self, binary_buffers)
+        out["type"] = name
+        return out
 
     as_serializable_dict.__doc__ = f"{name} as viser's serializer has it, without its type walk."
     as_serializable_dict.armlab_fast = True

@@ -8,7 +8,10 @@ so that was forty wake-ups a pass, each a turn of viser's loop for one tab. :cla
 keeps each tab's window closed the same way ``atomic()`` does, but instead of waking the loop
 at its end it notes the tab; :meth:`Wakes.wake` then wakes the loop once, and that one turn
 releases every noted tab's window. What each tab receives is unchanged: the same messages
-in the same window, sent a few milliseconds later (at the end of the pass).
+in the same window, sent at the latest a few milliseconds later (at the end of the pass; a
+turn of the loop for another reason may send it sooner, as viser also flags new messages
+from the queueing thread). Measured with ``python -m armlab.harness.serve_bench``: with the
+other cuts of that change, viser's thread ~0.55× the CPU per scene frame.
 
 Reads viser's private message buffers (``ClientHandle._websock_connection``, the buffer's
 ``atomic_counter``, ``buffer_lock``, ``message_event`` and ``event_loop``), checked against
