@@ -77,15 +77,16 @@ def _set_pose(h, position: np.ndarray, wxyz: np.ndarray) -> None:
         impl.api._queue_scene_message(viser_messages.SetOrientationMessage(impl.name, tuple(quat)))
 
 
-def _set_points(h, points: np.ndarray) -> None:
-    """``h.points = points`` (float32, a fresh array) as viser's setter queues it, without its
-    cast, comparison and two copies."""
+def _set_array(h, name: str, value: np.ndarray) -> None:
+    """``h.<name> = value`` (a line node's points or colours: a fresh array of the node's dtype,
+    known to differ, never changed after) as viser's setter queues it, without its cast,
+    comparison and two copies."""
     impl = getattr(h, "_impl", None)
     if impl is None or not hasattr(h, "_queue_update"):
-        h.points = points
+        setattr(h, name, value)
         return
-    impl.props.points = points
-    h._queue_update("points", points)
+    setattr(impl.props, name, value)
+    h._queue_update(name, value)
 
 
 def _rgb(rgba: np.ndarray) -> tuple[int, int, int]:
@@ -144,6 +145,12 @@ class MujocoScene:
         self._reach_geoms = [g for g in self.geoms if int(model.geom_bodyid[g]) in self.ghosts]
         # each tendon and where its muscle's activation is in a snapshot (None: not a muscle's)
         self._activation_of = [(t, index.tendons.index(t) if t in index.tendons else None) for t in self.tendons]
+        # the arrays a tendon path is read from, viewed once (an MjData attribute is a new view
+        # at every read; the memory under them stays the data's)
+        d = self.data
+        self._wrap = (d.ten_wrapadr, d.ten_wrapnum, d.wrap_xpos.reshape(-1, 3), d.wrap_obj.reshape(-1))
+        self._geom_frame = (d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3))
+        self._geom_type = model.geom_type.tolist()
         self._add_dial()
         self.frame_camera()
         self._drag_frame = self._hinge_frame()
@@ -343,13 +350,13 @@ class MujocoScene:
                     pts = self._tendon_path(t)
                     segments = np.empty((len(pts) - 1, 2, 3), np.float32)  # (a, b) per segment
                     segments[:, 0], segments[:, 1] = pts[:-1], pts[1:]
-                    _set_points(h, segments)
+                    _set_array(h, "points", segments)
                     origin = tuple(pts[0].tolist())  # the origin end: it names the muscle
                     if origin != self._label_at.get(t):
                         self._label_at[t] = origin
                         self.tendon_labels[t].position = origin
                 if tints[t] != self._tendon_rgb.get(t):
-                    h.colors = np.broadcast_to(np.array(tints[t], np.uint8), (TENDON_POINTS - 1, 2, 3)).copy()
+                    _set_array(h, "colors", np.broadcast_to(np.array(tints[t], np.uint8), (TENDON_POINTS - 1, 2, 3)).copy())
             self._tendon_rgb = tints
             if payload:
                 self._payload_visible = (payload_visible, payload_unknown)
@@ -369,10 +376,10 @@ class MujocoScene:
 
     def _tendon_path(self, t: int) -> np.ndarray:
         """The tendon's wrap path with arcs around wrapping geoms, as TENDON_POINTS points."""
-        d = self.data
-        adr, num = int(d.ten_wrapadr[t]), int(d.ten_wrapnum[t])
-        xs = d.wrap_xpos.reshape(-1, 3)[adr:adr + num]
-        objs = d.wrap_obj.reshape(-1)[adr:adr + num].tolist()  # (n, 2) in MuJoCo 4: flatten like wrap_xpos
+        wrapadr, wrapnum, wrap_xpos, wrap_obj = self._wrap
+        adr, num = int(wrapadr[t]), int(wrapnum[t])
+        xs = wrap_xpos[adr:adr + num]
+        objs = wrap_obj[adr:adr + num].tolist()  # (n, 2) in MuJoCo 4: flatten like wrap_xpos
         pieces = []
         for i in range(num):
             if objs[i] == -2:  # pulley: a break in the path; keep drawing the next branch
@@ -382,34 +389,41 @@ class MujocoScene:
                 pieces.append(self._arc(objs[i], xs[i], xs[i + 1]))
         path = np.concatenate(pieces) if pieces else np.empty((0, 3))
         if len(path) < 2:
-            path = np.stack([d.xpos[0], d.xpos[0]])
+            path = np.stack([self.data.xpos[0], self.data.xpos[0]])
         return _fixed_length(path, TENDON_POINTS)
 
     def _arc(self, geom: int, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
         """(k, 3) points strictly between p0 and p1 along the surface of a wrapping sphere or
         cylinder (k = ARC_POINTS, or 0 where the two coincide on a sphere)."""
-        d = self.data
-        c, R = d.geom_xpos[geom], d.geom_xmat[geom].reshape(3, 3)
-        a, b = R.T @ (p0 - c), R.T @ (p1 - c)
+        xpos, xmat = self._geom_frame
+        c, R = xpos[geom], xmat[geom]
         s = _ARC_S
-        if self.model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER:  # angle around the axis, height along it
-            (ax, ay, az), (bx, by, bz) = a.tolist(), b.tolist()
+        if self._geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER:  # angle around the axis, height along it
+            # the ends in the cylinder's frame (R.T @ (p - c)) in scalar arithmetic: two 3-vectors
+            # cost less as floats than as numpy calls
+            (cx, cy, cz), rows = c.tolist(), R.tolist()
+            u, w = [p - q for p, q in zip(p0.tolist(), (cx, cy, cz))], [p - q for p, q in zip(p1.tolist(), (cx, cy, cz))]
+            ax, ay, az = (rows[0][j] * u[0] + rows[1][j] * u[1] + rows[2][j] * u[2] for j in range(3))
+            bx, by, bz = (rows[0][j] * w[0] + rows[1][j] * w[1] + rows[2][j] * w[2] for j in range(3))
             ra, rb = math.hypot(ax, ay), math.hypot(bx, by)
             ta, tb = math.atan2(ay, ax), math.atan2(by, bx)
             dt = (tb - ta + math.pi) % (2 * math.pi) - math.pi  # the short way round
-            th, r = ta + s * dt, ra + s * (rb - ra)
-            local = np.concatenate([r * np.cos(th), r * np.sin(th), az + s * (bz - az)], axis=1)
+            th, r = ta + _ARC_S1 * dt, ra + _ARC_S1 * (rb - ra)
+            local = np.empty((ARC_POINTS, 3))
+            local[:, 0], local[:, 1], local[:, 2] = r * np.cos(th), r * np.sin(th), az + _ARC_S1 * (bz - az)
         else:
+            a, b = R.T @ (p0 - c), R.T @ (p1 - c)
             na, nb = np.linalg.norm(a), np.linalg.norm(b)
             omega = math.acos(float(np.clip(np.dot(a, b) / (na * nb + 1e-12), -1, 1)))
             if omega < 1e-6:
                 return np.empty((0, 3))
             v = (np.sin((1 - s) * omega) * (a / na) + np.sin(s * omega) * (b / nb)) / math.sin(omega)
             local = v * (na + s * (nb - na))
-        return c + local @ R.T
+        return local @ R.T + c
 
 
 _ARC_S = np.linspace(0, 1, ARC_POINTS + 2)[1:-1, None]  # (ARC_POINTS, 1): where along an arc
+_ARC_S1 = _ARC_S[:, 0].copy()  # the same, (ARC_POINTS,)
 
 
 def _nice(x: float) -> float:
