@@ -15,6 +15,10 @@ updates were drawn. ``{"ready": N}`` waits until N sessions are built.
 No physics runs while measuring: one session's arm was simulated before (EPC on a step
 program) and its published statuses and recorded rows are replayed to every session at real
 time, each from its own point of the trajectory. The sessions' own loops stay paused.
+
+Leans on the lab's private parts, as a bench may: ``LabApp._builder`` (sessions are built while
+no pump runs), ``LabApp._run`` and ``_stop`` (the app phase), a loop's ``_status``, ``_step``,
+``_push`` and ``record`` (what is replayed), and viser's event loop (its thread's CPU).
 """
 
 from __future__ import annotations
