@@ -105,7 +105,7 @@ def test_the_windows_of_a_pass_wake_viser_s_loop_once(server, pool):
         assert len(wakes_sent) == 3
         assert until(lambda: all("atomic" in t.markdown() for t in tabs), timeout=5)
         wakes_sent.clear()
-        wakes = Wakes()
+        wakes = Wakes(every=8)  # more windows than the three: woken at the end only
         for client, note in zip(seen, notes):
             with wakes.window(client):
                 note.content = "after"
@@ -117,6 +117,15 @@ def test_the_windows_of_a_pass_wake_viser_s_loop_once(server, pool):
         assert all(c._websock_connection.get_message_buffer().atomic_counter == 0 for c in seen)
         wakes.wake()  # nothing due: no wake-up
         assert len(wakes_sent) == 1
+        wakes_sent.clear()
+        wakes = Wakes(every=2)  # a wake-up every two windows on the way
+        for client, note in zip(seen, notes):
+            with wakes.window(client):
+                note.content = "again"
+        assert len(wakes_sent) == 1
+        wakes.wake()
+        assert len(wakes_sent) == 2
+        assert until(lambda: all("again" in t.markdown() for t in tabs), timeout=5)
     finally:
         loop.call_soon_threadsafe = threadsafe
 

@@ -1,4 +1,4 @@
-"""Every tab's window of one pump pass, handed to viser's event loop with one wake-up.
+"""The windows of one pump pass handed to viser's event loop with a few wake-ups, not one per tab.
 
 viser sends a tab what was queued for it when its event loop is woken: every message queued
 outside a ``with target.atomic()`` block, and the end of each such block, wakes it
@@ -6,12 +6,12 @@ outside a ``with target.atomic()`` block, and the end of each such block, wakes 
 turn of the loop to read it). The pump draws forty tabs a pass, each in a window of its own,
 so that was forty wake-ups a pass, each a turn of viser's loop for one tab. :class:`Wakes`
 keeps each tab's window closed the same way ``atomic()`` does, but instead of waking the loop
-at its end it notes the tab; :meth:`Wakes.wake` then wakes the loop once, and that one turn
-releases every noted tab's window. What each tab receives is unchanged: the same messages
-in the same window, sent at the latest a few milliseconds later (at the end of the pass; a
-turn of the loop for another reason may send it sooner, as viser also flags new messages
-from the queueing thread). Measured with ``python -m armlab.harness.serve_bench``: with the
-other cuts of that change, viser's thread ~0.55× the CPU per scene frame.
+at its end it notes the tab; every :data:`WAKE_EVERY` tabs, and at the end of the pass,
+:meth:`Wakes.wake` wakes the loop once, and that one turn releases every noted tab's window.
+What each tab receives is unchanged: the same messages in the same window, sent at the latest
+a few milliseconds later (once the next few tabs are drawn; a turn of the loop for another
+reason may send it sooner, as viser also flags new messages from the queueing thread).
+Measured with ``python -m armlab.harness.serve_bench``.
 
 Reads viser's private message buffers (``ClientHandle._websock_connection``, the buffer's
 ``atomic_counter``, ``buffer_lock``, ``message_event`` and ``event_loop``), checked against
@@ -43,11 +43,16 @@ def _release(buffers) -> None:
             buf.message_event.set()
 
 
-class Wakes:
-    """Windows of one pump pass; :meth:`wake` once at the end of the pass."""
+WAKE_EVERY = 8  # windows released per wake-up: the pass's sending spread over it, not one burst at its end
 
-    def __init__(self):
+
+class Wakes:
+    """Windows of one pump pass; :meth:`wake` at the end of the pass (and every ``every``
+    windows on the way, so viser's thread sends while the pump still draws)."""
+
+    def __init__(self, every: int = WAKE_EVERY):
         self._due: list = []
+        self.every = max(1, int(every))
 
     @contextlib.contextmanager
     def window(self, target):
@@ -65,9 +70,11 @@ class Wakes:
             with buf.buffer_lock:
                 buf.atomic_counter -= 1
             self._due.append(buf)
+            if len(self._due) >= self.every:
+                self.wake()
 
     def wake(self) -> None:
-        """Wake viser's event loop once for every window closed since the last wake."""
+        """Wake viser's event loop once for the windows closed since the last wake."""
         due, self._due = self._due, []
         if not due:
             return
