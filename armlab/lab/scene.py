@@ -32,10 +32,13 @@ ARC_POINTS = 12  # points on each arc around a wrapping geom
 STILL_RAD = 3e-4  # a joint moving less than this (0.017°, 0.1 mm at the hand) since the last frame is not redrawn
 
 
+_REST, _SPAN = REST_RGB.tolist(), (ACTIVE_RGB - REST_RGB).tolist()  # as floats: drawn twice a frame
+
+
 def activation_rgb(a: float) -> tuple[int, int, int]:
     """MuJoCo viewer colour of a muscle at activation ``a`` ∈ [0, 1], as 0–255 RGB."""
     a = min(1.0, max(0.0, a))
-    return tuple(int(round(255 * c)) for c in REST_RGB + a * (ACTIVE_RGB - REST_RGB))
+    return tuple(round(255 * (r + a * d)) for r, d in zip(_REST, _SPAN))
 
 
 def _capsule_mesh(radius: float, half_length: float, n_lat: int = 16, n_lon: int = 24):
@@ -57,28 +60,33 @@ def _capsule_mesh(radius: float, half_length: float, n_lat: int = 16, n_lon: int
 
 
 def _set_pose(h, position: np.ndarray, wxyz: np.ndarray) -> None:
-    """``h.position, h.wxyz = position, wxyz`` for a node known to have moved, as viser's own
-    setters queue it but without their cast and closeness test (measured: 30 µs a setter, most
-    of a frame's cost when forty tabs are drawn under one GIL)."""
+    """``h.position, h.wxyz = position, wxyz`` as viser's setters queue them but without their
+    cast and closeness test (measured: 30 µs a setter, most of a frame's cost when forty tabs
+    are drawn under one GIL), and only the part that changed: a forearm turning about its own
+    origin sends its orientation alone."""
     impl = getattr(h, "_impl", None)
     if impl is None or not hasattr(impl.api, "_queue_scene_message"):  # another viser: the public way
         h.position, h.wxyz = position, wxyz
         return
-    impl.position[:] = position
-    impl.wxyz[:] = wxyz
-    impl.api._queue_scene_message(viser_messages.SetPositionMessage(impl.name, tuple(map(float, position))))
-    impl.api._queue_scene_message(viser_messages.SetOrientationMessage(impl.name, tuple(map(float, wxyz))))
+    pos, quat = position.tolist(), wxyz.tolist()
+    if pos != impl.position.tolist():
+        impl.position[:] = pos
+        impl.api._queue_scene_message(viser_messages.SetPositionMessage(impl.name, tuple(pos)))
+    if quat != impl.wxyz.tolist():
+        impl.wxyz[:] = quat
+        impl.api._queue_scene_message(viser_messages.SetOrientationMessage(impl.name, tuple(quat)))
 
 
-def _set_points(h, points: np.ndarray) -> None:
-    """``h.points = points`` (float32, a fresh array) as viser's setter queues it, without its
-    cast, comparison and two copies."""
+def _set_array(h, name: str, value: np.ndarray) -> None:
+    """``h.<name> = value`` (a line node's points or colours: a fresh array of the node's dtype,
+    known to differ, never changed after) as viser's setter queues it, without its cast,
+    comparison and two copies."""
     impl = getattr(h, "_impl", None)
     if impl is None or not hasattr(h, "_queue_update"):
-        h.points = points
+        setattr(h, name, value)
         return
-    impl.props.points = points
-    h._queue_update("points", points)
+    setattr(impl.props, name, value)
+    h._queue_update(name, value)
 
 
 def _rgb(rgba: np.ndarray) -> tuple[int, int, int]:
@@ -135,6 +143,14 @@ class MujocoScene:
         self._posed_static = False
         self._ghost_at: float | None = None  # the target angle the ghost is posed at
         self._reach_geoms = [g for g in self.geoms if int(model.geom_bodyid[g]) in self.ghosts]
+        # each tendon and where its muscle's activation is in a snapshot (None: not a muscle's)
+        self._activation_of = [(t, index.tendons.index(t) if t in index.tendons else None) for t in self.tendons]
+        # the arrays a tendon path is read from, viewed once (an MjData attribute is a new view
+        # at every read; the memory under them stays the data's)
+        d = self.data
+        self._wrap = (d.ten_wrapadr, d.ten_wrapnum, d.wrap_xpos.reshape(-1, 3), d.wrap_obj.reshape(-1))
+        self._geom_frame = (d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3))
+        self._geom_type = model.geom_type.tolist()
         self._add_dial()
         self.frame_camera()
         self._drag_frame = self._hinge_frame()
@@ -300,8 +316,7 @@ class MujocoScene:
         the wire. Returns whether the arm itself was redrawn (a scene frame)."""
         m, d, g = self.model, self.data, self.ghost_data
         moved = self._drawn_angle is None or abs(angle_rad - self._drawn_angle) >= STILL_RAD
-        tints = {t: activation_rgb(activations[self.index.tendons.index(t)] if t in self.index.tendons else 0.0)
-                 for t in self.tendons}
+        tints = {t: activation_rgb(activations[k] if k is not None else 0.0) for t, k in self._activation_of}
         retint = tints != self._tendon_rgb
         payload = (payload_visible, payload_unknown) != self._payload_visible
         if not (moved or retint or payload or target_rad != self._ghost_at):
@@ -333,13 +348,15 @@ class MujocoScene:
             for t, h in self.tendons.items():
                 if moved:
                     pts = self._tendon_path(t)
-                    _set_points(h, np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32))
-                    origin = tuple(float(v) for v in pts[0])  # the origin end: it names the muscle
+                    segments = np.empty((len(pts) - 1, 2, 3), np.float32)  # (a, b) per segment
+                    segments[:, 0], segments[:, 1] = pts[:-1], pts[1:]
+                    _set_array(h, "points", segments)
+                    origin = tuple(pts[0].tolist())  # the origin end: it names the muscle
                     if origin != self._label_at.get(t):
                         self._label_at[t] = origin
                         self.tendon_labels[t].position = origin
                 if tints[t] != self._tendon_rgb.get(t):
-                    h.colors = np.broadcast_to(np.array(tints[t], np.uint8), (TENDON_POINTS - 1, 2, 3)).copy()
+                    _set_array(h, "colors", np.broadcast_to(np.array(tints[t], np.uint8), (TENDON_POINTS - 1, 2, 3)).copy())
             self._tendon_rgb = tints
             if payload:
                 self._payload_visible = (payload_visible, payload_unknown)
@@ -353,49 +370,60 @@ class MujocoScene:
                             h.visible = payload_visible
                             if hasattr(h, "color"):
                                 h.color = UNKNOWN_PAYLOAD_RGB if payload_unknown else _rgb(rgba)
-        self.server.flush()
+        # no server.flush(): it only shortens viser's 1/60 s pause after a window, and frames
+        # come 50 ms apart; it cost a wake-up of viser's loop (a syscall) per frame
         return moved
 
     def _tendon_path(self, t: int) -> np.ndarray:
         """The tendon's wrap path with arcs around wrapping geoms, as TENDON_POINTS points."""
-        d = self.data
-        adr, num = int(d.ten_wrapadr[t]), int(d.ten_wrapnum[t])
-        xs = d.wrap_xpos.reshape(-1, 3)[adr:adr + num]
-        objs = d.wrap_obj.reshape(-1)[adr:adr + num]  # (n, 2) in MuJoCo 4: flatten like wrap_xpos
-        path = []
+        wrapadr, wrapnum, wrap_xpos, wrap_obj = self._wrap
+        adr, num = int(wrapadr[t]), int(wrapnum[t])
+        xs = wrap_xpos[adr:adr + num]
+        objs = wrap_obj[adr:adr + num].tolist()  # (n, 2) in MuJoCo 4: flatten like wrap_xpos
+        pieces = []
         for i in range(num):
             if objs[i] == -2:  # pulley: a break in the path; keep drawing the next branch
                 continue
-            path.append(xs[i])
+            pieces.append(xs[i:i + 1])
             if i + 1 < num and objs[i] >= 0 and objs[i + 1] == objs[i]:
-                path += self._arc(int(objs[i]), xs[i], xs[i + 1])
+                pieces.append(self._arc(objs[i], xs[i], xs[i + 1]))
+        path = np.concatenate(pieces) if pieces else np.empty((0, 3))
         if len(path) < 2:
-            path = [d.xpos[0], d.xpos[0]]
-        return _fixed_length(np.asarray(path), TENDON_POINTS)
+            path = np.stack([self.data.xpos[0], self.data.xpos[0]])
+        return _fixed_length(path, TENDON_POINTS)
 
-    def _arc(self, geom: int, p0: np.ndarray, p1: np.ndarray) -> list[np.ndarray]:
-        """Points strictly between p0 and p1 along the surface of a wrapping sphere or cylinder."""
-        d = self.data
-        c, R = d.geom_xpos[geom], d.geom_xmat[geom].reshape(3, 3)
-        a, b = R.T @ (p0 - c), R.T @ (p1 - c)
+    def _arc(self, geom: int, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+        """(k, 3) points strictly between p0 and p1 along the surface of a wrapping sphere or
+        cylinder (k = ARC_POINTS, or 0 where the two coincide on a sphere)."""
+        xpos, xmat = self._geom_frame
+        c, R = xpos[geom], xmat[geom]
         s = _ARC_S
-        if self.model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER:  # angle around the axis, height along it
-            ra, rb = np.hypot(a[0], a[1]), np.hypot(b[0], b[1])
-            ta, tb = math.atan2(a[1], a[0]), math.atan2(b[1], b[0])
+        if self._geom_type[geom] == mujoco.mjtGeom.mjGEOM_CYLINDER:  # angle around the axis, height along it
+            # the ends in the cylinder's frame (R.T @ (p - c)) in scalar arithmetic: two 3-vectors
+            # cost less as floats than as numpy calls
+            (cx, cy, cz), rows = c.tolist(), R.tolist()
+            u, w = [p - q for p, q in zip(p0.tolist(), (cx, cy, cz))], [p - q for p, q in zip(p1.tolist(), (cx, cy, cz))]
+            ax, ay, az = (rows[0][j] * u[0] + rows[1][j] * u[1] + rows[2][j] * u[2] for j in range(3))
+            bx, by, bz = (rows[0][j] * w[0] + rows[1][j] * w[1] + rows[2][j] * w[2] for j in range(3))
+            ra, rb = math.hypot(ax, ay), math.hypot(bx, by)
+            ta, tb = math.atan2(ay, ax), math.atan2(by, bx)
             dt = (tb - ta + math.pi) % (2 * math.pi) - math.pi  # the short way round
-            th, r = ta + s * dt, ra + s * (rb - ra)
-            local = np.concatenate([r * np.cos(th), r * np.sin(th), a[2] + s * (b[2] - a[2])], axis=1)
+            th, r = ta + _ARC_S1 * dt, ra + _ARC_S1 * (rb - ra)
+            local = np.empty((ARC_POINTS, 3))
+            local[:, 0], local[:, 1], local[:, 2] = r * np.cos(th), r * np.sin(th), az + _ARC_S1 * (bz - az)
         else:
+            a, b = R.T @ (p0 - c), R.T @ (p1 - c)
             na, nb = np.linalg.norm(a), np.linalg.norm(b)
             omega = math.acos(float(np.clip(np.dot(a, b) / (na * nb + 1e-12), -1, 1)))
             if omega < 1e-6:
-                return []
+                return np.empty((0, 3))
             v = (np.sin((1 - s) * omega) * (a / na) + np.sin(s * omega) * (b / nb)) / math.sin(omega)
             local = v * (na + s * (nb - na))
-        return list(c + local @ R.T)
+        return local @ R.T + c
 
 
 _ARC_S = np.linspace(0, 1, ARC_POINTS + 2)[1:-1, None]  # (ARC_POINTS, 1): where along an arc
+_ARC_S1 = _ARC_S[:, 0].copy()  # the same, (ARC_POINTS,)
 
 
 def _nice(x: float) -> float:
@@ -407,7 +435,9 @@ def _nice(x: float) -> float:
 def _fixed_length(path: np.ndarray, n: int) -> np.ndarray:
     """Exactly ``n`` points: short paths padded with their end point (zero-length segments draw
     nothing), long ones resampled evenly by length."""
-    if len(path) <= n:
+    if len(path) == n:
+        return path
+    if len(path) < n:
         return np.concatenate([path, np.repeat(path[-1:], n - len(path), axis=0)])
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
