@@ -109,15 +109,37 @@ def test_the_end_of_the_loop_process_is_told_and_a_new_arm_starts_a_new_one():
         assert loop.wait_for(lambda s: not s.playing and "simulation process ended" in s.paused_reason, 30)
         events = loop.pop_events()
         assert [e.title for e in events] == ["The simulation stopped"] and events[0].kind == "error"
-        assert not loop.alive
-        with pytest.raises(P.ParamError, match="stopped"):
-            loop.play()
+        assert not loop.alive and not loop.flush(5)
+        loop.play()  # told once already: a click on its page does nothing more
+        assert not loop.status().playing and loop.pop_events() == []
         again = host.new_loop(None, "epc")  # the next tab gets an arm in a new process
         again.play()
-        assert again.wait_for(lambda s: s.snapshot.time > 0.1, 30) and again.alive
+        assert again.wait_for(lambda s: s.snapshot.time > 0.5, 30) and again.alive
+        # the old process's end was told to its own arms only, never to the new process's
+        assert again.status().playing and again.pop_events() == [] and len(host) == 1
     finally:
         host.stop()
     assert not host.alive
+
+
+def test_what_cannot_be_sent_or_applied_fails_alone(host):
+    """A value that cannot cross to the loop process, and a command that fails there in a way
+    no check foresaw, are refused with a message; the process and the other arms run on."""
+    witness = host.new_loop(None, "epc")
+    try:
+        witness.play()
+        with pytest.raises(P.ParamError):
+            host.new_loop({"target_deg": lambda: 1}, "epc")  # checked here: one line, nothing sent
+        loop = host.new_loop(None, "epc")
+        loop._call("set_speed")  # arrives without its argument: fails there, not with the process
+        assert loop.flush(30) and witness.flush(30)
+        events = loop.pop_events()
+        assert [e.title for e in events] == ["Not applied"] and "TypeError" in events[0].message
+        t = witness.status().snapshot.time
+        assert witness.wait_for(lambda s: s.snapshot.time > t + 0.1, 30) and host.alive
+        loop.stop()
+    finally:
+        witness.stop()
 
 
 def test_a_mirrored_record_is_the_record():

@@ -60,20 +60,23 @@ def check_controller(name: str) -> str:
     return name
 
 
+def _within(value: object, bounds: tuple[float, float], what: str, unit: str) -> float:
+    lo, hi = bounds
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise P.ParamError(f"{what} {value!r} is not a number") from None
+    if not (lo <= v <= hi):
+        raise P.ParamError(f"{what} {value} is outside [{lo:g}, {hi:g}] {unit}")
+    return v
+
+
 def check_speed(speed: object) -> float:
-    lo, hi = SPEED_RANGE
-    s = float(speed)
-    if not (lo <= s <= hi):
-        raise P.ParamError(f"speed {speed} is outside [{lo:g}, {hi:g}] × real time")
-    return s
+    return _within(speed, SPEED_RANGE, "speed", "× real time")
 
 
 def check_trial(duration_s: object) -> float:
-    lo, hi = TRIAL_RANGE_S
-    d = float(duration_s)
-    if not (lo <= d <= hi):
-        raise P.ParamError(f"trial length {duration_s} s is outside [{lo:g}, {hi:g}] s")
-    return d
+    return _within(duration_s, TRIAL_RANGE_S, "trial length", "s")
 
 
 def check_pulse(torque_nm: object, duration_s: object) -> tuple[float, float]:

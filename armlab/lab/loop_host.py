@@ -25,6 +25,7 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -36,8 +37,8 @@ from .record import RunRecord
 
 PUBLISH_S = 0.02  # the loop process sends what changed 50 times a second: the pump draws at 20 Hz
 PACKAGE_PARENT = str(Path(__file__).resolve().parents[2])  # where this armlab is imported from
-START_TIMEOUT_S = 60.0
-TRIM_AFTER_S = 1.0  # the loop process hands freed memory back this long after an arm left  # a new loop: the process's start (imports) and the controller's reset
+START_TIMEOUT_S = 60.0  # a new loop: the process's start (imports) and the controller's reset
+TRIM_AFTER_S = 1.0  # the loop process hands freed memory back this long after an arm left
 # the status fields sent on every change; values and program only when they are new objects
 _FIELDS = tuple(f for f in LabStatus.__dataclass_fields__ if f not in ("values", "program"))
 _COMMANDS = frozenset({"set_param", "set_params", "set_controller", "play", "pause", "step", "reset",
@@ -56,9 +57,9 @@ class RemoteLoop(LoopReader):
     ``current_run()``) are of the mirror the host keeps current, at most ``PUBLISH_S`` old.
     """
 
-    def __init__(self, host: "LoopHost", lid: int, model_path, dt: float, record_every: int,
+    def __init__(self, link: "_Link", lid: int, model_path, dt: float, record_every: int,
                  columns: list[str], capacity: int):
-        self._host, self._lid = host, lid
+        self._link, self._lid = link, lid
         self.model_path, self.dt, self.record_every = model_path, dt, record_every
         self.record = RunRecord(columns, capacity)
         self._events: queue.Queue[LabEvent] = queue.Queue()
@@ -69,9 +70,9 @@ class RemoteLoop(LoopReader):
 
     # --- commands (any thread) ---------------------------------------------------------------------
     def _call(self, method: str, *args) -> None:
-        if self._lost:
-            raise P.ParamError("this arm's simulation has stopped; reload the page for a new one")
-        self._host.send(("call", self._lid, method, args))
+        if self._lost or self._stopped:
+            return  # its page was told once (the status line and a notice); a click does nothing
+        self._link.send(("call", self._lid, method, args))
 
     def set_param(self, name: str, value: object) -> float:
         v = P.check_value(name, value)
@@ -116,7 +117,7 @@ class RemoteLoop(LoopReader):
         """Wait until every command sent so far has been applied and its status mirrored here."""
         if self._lost or self._stopped:
             return False
-        return self._host.request(("flush", self._lid), timeout) is not None
+        return self._link.request(("flush", self._lid), timeout) is not None
 
     # --- lifecycle -----------------------------------------------------------------------------------
     def start(self, group=None) -> "RemoteLoop":
@@ -125,11 +126,11 @@ class RemoteLoop(LoopReader):
     def stop(self, timeout: float = 5.0) -> None:
         if not self._stopped:
             self._stopped = True
-            self._host.forget(self._lid)
+            self._link.forget(self._lid)
 
     @property
     def alive(self) -> bool:
-        return not (self._stopped or self._lost) and self._host.alive
+        return not (self._stopped or self._lost) and self._link.alive
 
     # --- the host's reader thread ---------------------------------------------------------------------
     def _receive(self, item: tuple) -> None:
@@ -162,188 +163,231 @@ class RemoteLoop(LoopReader):
         self._events.put(LabEvent("error", "The simulation stopped", message + " — reload the page for a new arm."))
 
 
+class _Link:
+    """One loop process, the socket to it, its reader and writer threads, the loops it runs.
+
+    A process that ended is a link that ended: its threads tell only its own loops and waiters,
+    so a new process started meanwhile (the next tab's) is never mistaken for the one that died.
+    """
+
+    def __init__(self, tick_s: float):
+        # A new interpreter running this module, not multiprocessing's spawn: spawn imports the
+        # caller's __main__ again, which an unguarded script (a notebook cell, a bench) would run
+        # twice; nor fork, which would copy viser's threads' locks mid-use. The same armlab as
+        # this process's (a checkout, a base tree on PYTHONPATH), and the same working directory:
+        # a relative model path means what it meant here.
+        ours, theirs = socket.socketpair()
+        path = os.pathsep.join(p for p in (PACKAGE_PARENT, os.environ.get("PYTHONPATH", "")) if p)
+        self.proc = subprocess.Popen([sys.executable, "-m", "armlab.lab.loop_host", str(theirs.fileno()), repr(tick_s)],
+                                     pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL,
+                                     env={**os.environ, "PYTHONPATH": path})
+        theirs.close()
+        self.conn = Connection(ours.detach())
+        self.loops: dict[int, RemoteLoop] = {}
+        self.replies: dict[int, list] = {}  # request id → [event, reply, adopt]
+        self.lock = threading.Lock()
+        self.outbox: queue.SimpleQueue = queue.SimpleQueue()  # messages for the writer thread
+        self.broken = False
+        self.stopping = False
+        self.threads = [threading.Thread(target=self._read, name="armlab-loop-host", daemon=True),
+                        threading.Thread(target=self._write, name="armlab-loop-send", daemon=True)]
+        for t in self.threads:
+            t.start()
+
+    @property
+    def alive(self) -> bool:
+        return not self.broken and self.proc.poll() is None
+
+    def send(self, message: tuple) -> None:
+        """Queue ``message`` for the loop process (the writer thread sends what queued together)."""
+        if self.broken:
+            raise LoopProcessLost("the simulation process has stopped")
+        self.outbox.put(message)
+
+    def request(self, message: tuple, timeout: float, adopt=None):
+        """Send ``message`` with a request id; its reply (made by ``adopt(reply)`` on the reader
+        thread when given), or None (no reply within ``timeout``, or the process ended)."""
+        rid = next(_IDS)
+        waiter = self.replies[rid] = [threading.Event(), None, adopt]
+        try:
+            self.send((message[0], rid) + message[1:])
+            waiter[0].wait(timeout)
+            return waiter[1]
+        except LoopProcessLost:
+            return None
+        finally:
+            waiter[2] = None  # a reply arriving now is not adopted: nobody waits for it
+            self.replies.pop(rid, None)
+
+    def forget(self, lid: int) -> None:
+        """Stop loop ``lid`` there and stop mirroring it here."""
+        with self.lock:
+            self.loops.pop(lid, None)
+        try:
+            self.send(("stop", lid))
+        except LoopProcessLost:
+            pass  # the process is gone, and the loop with it
+
+    def stop(self, timeout: float) -> None:
+        self.stopping = True
+        self.outbox.put(("quit",))
+        self.outbox.put(None)  # and the writer thread ends
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout)
+        for t in self.threads:
+            t.join(timeout)
+
+    def _write(self) -> None:
+        """The writer thread: a GUI callback only queues, so it never waits on the pipe (nor for
+        the interpreter lock after a write); a slider storm goes as a few batches."""
+        while True:
+            batch = [self.outbox.get()]
+            while not self.outbox.empty():
+                batch.append(self.outbox.get_nowait())
+            last = None in batch
+            batch = [m for m in batch if m is not None]
+            try:
+                if batch:
+                    self.conn.send(batch)
+            except (OSError, ValueError):  # the process is gone: the reader tells its loops
+                self.broken = True
+                return
+            except Exception as exc:  # a message that cannot go (unpicklable): drop it alone
+                for message in batch:
+                    try:
+                        self.conn.send([message])
+                    except (OSError, ValueError):
+                        self.broken = True
+                        return
+                    except Exception:
+                        print(f"armlab lab: a command for the simulation could not be sent and was "
+                              f"dropped ({type(exc).__name__}: {exc})", file=sys.stderr)
+            if last:
+                return
+
+    def _read(self) -> None:
+        """The reader thread: mirror every batch; when the process ends, tell its loops."""
+        why = None
+        while True:
+            try:
+                _, items, replies = self.conn.recv()
+            except (EOFError, OSError):
+                break
+            except Exception as exc:  # a batch that cannot be read: the stream is lost from here
+                why = f"{type(exc).__name__}: {exc}"
+                break
+            waiters = []
+            for rid, reply in replies:
+                waiter = self.replies.get(rid)
+                if waiter is None:
+                    continue
+                try:
+                    waiter[1] = reply if waiter[2] is None else waiter[2](reply)
+                except Exception as exc:  # the new arm could not be mirrored: its tab is told
+                    waiter[1] = (False, ("RuntimeError", f"{type(exc).__name__}: {exc}"))
+                waiters.append(waiter)
+            for item in items:
+                loop = self.loops.get(item[0])
+                if loop is None:
+                    continue
+                try:
+                    loop._receive(item)
+                except Exception as exc:  # that arm's mirror is lost, not the others'
+                    self.forget(item[0])
+                    loop._end(f"its view here failed ({type(exc).__name__}: {exc})")
+            for waiter in waiters:  # after the items: a flushed status is mirrored first
+                waiter[0].set()
+        self._ended(why)
+
+    def _ended(self, why: str | None) -> None:
+        self.broken = True
+        self.outbox.put(None)  # this link's writer ends
+        if self.proc.poll() is None and not self.stopping:
+            self.proc.kill()  # the stream broke but the process lives on: end it
+        try:
+            code = self.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        with self.lock:
+            lost, self.loops = list(self.loops.values()), {}
+        for waiter in list(self.replies.values()):
+            waiter[0].set()  # nothing more will answer them
+        if self.stopping:
+            return
+        message = f"the simulation process ended (exit code {code}{'; ' + why if why else ''})"
+        print(f"armlab lab: {message}", file=sys.stderr)
+        for loop in lost:
+            loop._end(message)
+
+
+_IDS = itertools.count(1)  # loop and request ids, unique across the processes of a lab
+
+
 class LoopHost:
     """The loop process and the mirrors of its loops. ``new_loop()`` per tab; ``stop()`` at the end.
 
-    Takes the place of a :class:`LoopGroup` in the lab (``len()``, ``alive``, ``stop()``).
+    Takes the place of a :class:`LoopGroup` in the lab (``len()``, ``alive``, ``stop()``); if the
+    process ends, its arms are told and the next ``new_loop()`` starts a new one.
     """
 
     def __init__(self, tick_s: float = 0.005):
         self.tick_s = tick_s
-        self._loops: dict[int, RemoteLoop] = {}
-        self._lock = threading.Lock()
-        self._ids = itertools.count(1)
-        self._replies: dict[int, list] = {}  # request id → [event, reply, adopt]
-        self._outbox: queue.SimpleQueue = queue.SimpleQueue()  # messages for the writer thread
-        self._broken = False
-        self._proc = None
-        self._conn = None
         self._started = threading.Lock()  # one start at a time
         self._stopping = False
-        self._start_process()
-
-    def _start_process(self) -> None:
-        # A new interpreter running this module, not multiprocessing's spawn: spawn imports the
-        # caller's __main__ again, which an unguarded script (a notebook cell, a bench) would run
-        # twice; nor fork, which would copy viser's threads' locks mid-use.
-        ours, theirs = socket.socketpair()
-        # the same armlab as this process's (a checkout, a base tree on PYTHONPATH), and the same
-        # working directory: a relative model path means what it meant here
-        path = os.pathsep.join(p for p in (PACKAGE_PARENT, os.environ.get("PYTHONPATH", "")) if p)
-        proc = subprocess.Popen([sys.executable, "-m", "armlab.lab.loop_host", str(theirs.fileno()), repr(self.tick_s)],
-                                pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL,
-                                env={**os.environ, "PYTHONPATH": path})
-        theirs.close()
-        conn = Connection(ours.detach())
-        self._conn, self._proc, self._broken = conn, proc, False
-        self._outbox = queue.SimpleQueue()
-        self._threads = [threading.Thread(target=self._read, args=(conn, proc), name="armlab-loop-host", daemon=True),
-                         threading.Thread(target=self._write, args=(conn, self._outbox), name="armlab-loop-send",
-                                          daemon=True)]
-        for t in self._threads:
-            t.start()
+        self._link = _Link(tick_s)
 
     def __len__(self) -> int:
-        return len(self._loops)
+        return len(self._link.loops)
 
     @property
     def alive(self) -> bool:
-        return self._proc is not None and self._proc.poll() is None and not self._broken
+        return self._link.alive
 
     @property
     def pid(self) -> int | None:
-        return self._proc.pid if self._proc is not None else None
+        return self._link.proc.pid
 
     def new_loop(self, values: dict | None = None, controller: str = "constant",
                  model_path: str | Path | None = None, tick_s: float | None = None) -> RemoteLoop:
         """A LabLoop made and started in the loop process (a new process if the last one ended);
         raises what making it raised there (a bad value: ParamError)."""
+        values = check_setting(values or {}, controller)  # refused here, in one line, as LabLoop would
         with self._started:
-            if not self.alive and not self._stopping:
-                self._start_process()
-        lid = next(self._ids)
+            if not self._link.alive and not self._stopping:
+                self._link = _Link(self.tick_s)
+            link = self._link
+        lid = next(_IDS)
 
         def adopt(reply):  # on the reader thread, before the batch's items: none is missed
             ok, payload = reply
             if not ok:
                 return reply
             dt, record_every, columns, capacity, first = payload
-            loop = RemoteLoop(self, lid, model_path, dt, record_every, columns, capacity)
+            loop = RemoteLoop(link, lid, model_path, dt, record_every, columns, capacity)
             loop._status = _new_status(**dict(zip(_FIELDS, first[1])), values=first[2], program=first[3])
             loop._receive(first)
-            with self._lock:
-                self._loops[lid] = loop
+            with link.lock:
+                link.loops[lid] = loop
             return True, loop
 
-        reply = self.request(("new", lid, values, controller,
+        reply = link.request(("new", lid, values, controller,
                               None if model_path is None else str(model_path), tick_s or self.tick_s),
                              START_TIMEOUT_S, adopt)
         if reply is None:
-            self.forget(lid)  # made there after all, later: not left running unseen
-            raise LoopProcessLost("the loop process did not answer")
+            link.forget(lid)  # made there after all, later: not left running unseen
+            raise LoopProcessLost("the simulation process did not answer; reload the page to try again")
         ok, payload = reply
         if not ok:
             kind, message = payload
             raise (P.ParamError if kind == "ParamError" else RuntimeError)(message)
         return payload
 
-    def forget(self, lid: int) -> None:
-        """Stop loop ``lid`` there and stop mirroring it here."""
-        with self._lock:
-            self._loops.pop(lid, None)
-        try:
-            self.send(("stop", lid))
-        except P.ParamError:
-            pass  # the process is gone, and the loop with it
-
-    def send(self, message: tuple) -> None:
-        """Queue ``message`` for the loop process (the writer thread sends what queued together)."""
-        if self._broken:
-            raise P.ParamError("the simulation process has stopped")
-        self._outbox.put(message)
-
-    def _write(self, conn, outbox: queue.SimpleQueue) -> None:
-        """The host's writer thread: a GUI callback only queues, so it never waits on the pipe
-        (nor for the interpreter lock after a write); a slider storm goes as a few batches."""
-        while True:
-            batch = [outbox.get()]
-            while not outbox.empty():
-                batch.append(outbox.get_nowait())
-            last = None in batch
-            batch = [m for m in batch if m is not None]
-            try:
-                if batch:
-                    conn.send(batch)
-            except (OSError, ValueError):
-                self._broken = True
-                return
-            if last:
-                return
-
-    def request(self, message: tuple, timeout: float, adopt=None):
-        """Send ``message`` with a request id; its reply (made by ``adopt(reply)`` on the reader
-        thread when given), or None (no reply within ``timeout``)."""
-        rid = next(self._ids)
-        waiter = self._replies[rid] = [threading.Event(), None, adopt]
-        try:
-            self.send((message[0], rid) + message[1:])
-            waiter[0].wait(timeout)
-            return waiter[1]
-        except P.ParamError:
-            return None
-        finally:
-            self._replies.pop(rid, None)
-
     def stop(self, timeout: float = 5.0) -> None:
         self._stopping = True
-        self._outbox.put(("quit",))
-        self._outbox.put(None)  # and the writer thread ends
-        if self._proc is not None:
-            try:
-                self._proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait(timeout)
-        for t in self._threads:
-            t.join(timeout)
-
-    def _read(self, conn, proc) -> None:
-        """The host's reader thread: mirror every batch; when the process ends, tell its loops."""
-        while True:
-            try:
-                kind, items, replies = conn.recv()
-            except (EOFError, OSError):
-                break
-            waiters = []
-            for rid, reply in replies:
-                waiter = self._replies.get(rid)
-                if waiter is not None:
-                    waiter[1] = reply if waiter[2] is None else waiter[2](reply)
-                    waiters.append(waiter)
-            for item in items:
-                loop = self._loops.get(item[0])
-                if loop is not None:
-                    loop._receive(item)
-            for waiter in waiters:  # after the items: a flushed status is mirrored first
-                waiter[0].set()
-        self._broken = True
-        self._outbox.put(None)
-        try:
-            code = proc.wait(2.0)
-        except subprocess.TimeoutExpired:  # the pipe broke but the process lives on: end it
-            proc.kill()
-            code = proc.wait(5.0)
-        if self._stopping:
-            return
-        message = f"the simulation process ended (exit code {code})"
-        print(f"armlab lab: {message}", file=sys.stderr)
-        with self._lock:
-            lost = [lp for lid, lp in self._loops.items()]
-            self._loops.clear()
-        for loop in lost:
-            loop._end(message)
-        for waiter in list(self._replies.values()):
-            waiter[0].set()
+        self._link.stop(timeout)
 
 
 # --- the loop process -------------------------------------------------------------------------------
@@ -379,6 +423,24 @@ def _changes(lid: int, loop: LabLoop, seen: _Seen, force: bool = False) -> tuple
     seen.step = loop._step
     fields = tuple(status.__dict__[f] for f in _FIELDS)
     return (lid, fields, values, program, record.generation, columns, rows, events, step, loop._push)
+
+
+def _send_one_by_one(conn, items: list[tuple], answered: list, loops: dict[int, LabLoop]) -> bool:
+    """Send a batch item by item, failing the loop whose item cannot go; False: the pipe is gone."""
+    try:
+        conn.send(("update", [], answered))
+        for item in items:
+            try:
+                conn.send(("update", [item], []))
+            except (OSError, ValueError):
+                raise
+            except Exception as exc:
+                loop = loops.get(item[0])
+                if loop is not None:
+                    loop._fail("Simulation error", f"its state could not be sent: {type(exc).__name__}: {exc}", exc)
+    except (OSError, ValueError):
+        return False
+    return True
 
 
 def serve_loops(conn, tick_s: float) -> None:
@@ -437,12 +499,35 @@ def serve_loops(conn, tick_s: float) -> None:
             return False
         return True
 
+    def handled(message) -> bool:
+        """``handle(message)``; an unexpected failure is that loop's (told there), not the process's."""
+        try:
+            return handle(message)
+        except Exception as exc:
+            traceback.print_exception(exc)
+            loop = loops.get(message[1]) if isinstance(message, tuple) and len(message) > 1 else None
+            if isinstance(loop, LabLoop):
+                loop._events.put(LabEvent("warning", "Not applied", f"{type(exc).__name__}: {exc}"))
+            return True
+
+    def changes() -> list[tuple]:
+        items = []
+        for lid, loop in list(loops.items()):
+            try:
+                item = _changes(lid, loop, seen[lid])
+            except Exception as exc:  # that loop pauses with the reason; the others publish on
+                loop._fail("Simulation error", f"{type(exc).__name__}: {exc}", exc)
+                continue
+            if item is not None:
+                items.append(item)
+        return items
+
     running = True
     while running:
         try:
             while running and conn.poll(0):
                 for message in conn.recv():
-                    running = running and handle(message)
+                    running = running and handled(message)
         except (EOFError, OSError):  # the lab process is gone
             break
         busy = group.turn()
@@ -450,12 +535,15 @@ def serve_loops(conn, tick_s: float) -> None:
         if replies or now >= next_publish:
             next_publish = now + PUBLISH_S
             answered, replies[:] = list(replies), []
-            items = [it for lid, lp in loops.items() if (it := _changes(lid, lp, seen[lid])) is not None]
+            items = changes()
             if items or answered:
                 try:
                     conn.send(("update", items, answered))
-                except (OSError, ValueError):
+                except (OSError, ValueError):  # the lab process is gone
                     break
+                except Exception:  # one item that cannot be sent (unpicklable): fail that loop alone
+                    if not _send_one_by_one(conn, items, answered, loops):
+                        break
         if trim_at is not None and now >= trim_at and not busy:
             trim_at = None
             release_freed_memory()
