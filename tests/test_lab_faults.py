@@ -112,6 +112,20 @@ def test_sandbox_sessions_are_independent_limited_and_freed(pool, sandbox):
     assert not sandbox.group.alive  # the loop process ended with the lab
 
 
+def test_a_tab_whose_arm_cannot_be_made_is_told_why(pool, sandbox, monkeypatch):
+    def fail(*args, **kwargs):
+        raise RuntimeError("no arm today")
+
+    monkeypatch.setattr(sandbox.group, "new_loop", fail)
+    tab = pool.open(sandbox.url)
+    assert _until(lambda: tab.state.modals == ["Your arm could not be started"])
+    assert _until(lambda: any("no arm today" in m and "Reload" in m for m in tab.markdown()))
+    assert not sandbox.sessions()
+    monkeypatch.undo()
+    again, s = open_tab(pool, sandbox)  # the next tab is served as usual
+    assert s.loop.alive
+
+
 def test_disconnect_mid_update_mid_trial_mid_download(pool, sandbox, capfd):
     witness, sw = open_tab(pool, sandbox)
     pool.call(witness.click("Play"))

@@ -72,6 +72,15 @@ def _shared_part(name: str) -> property:
                     doc=f"The shared session's ``{name}`` (None in sandbox mode).")
 
 
+def _tell_failed(client: viser.ClientHandle, exc: Exception) -> None:
+    """The tab whose arm could not be made reads why, rather than a page that never fills."""
+    try:
+        with client.gui.add_modal("Your arm could not be started"):
+            client.gui.add_markdown(f"{type(exc).__name__}: {exc}\n\nReload the page to try again.")
+    except Exception:  # the tab has gone meanwhile
+        pass
+
+
 def full_message(limit: int) -> str:
     return (f"**The lab is full ({limit} sessions).** Every student's arm runs on this one machine, "
             "and one more would slow everyone down. Ask the teacher, or try again when someone "
@@ -284,6 +293,7 @@ class LabApp:
                     loop.play()
             except Exception as exc:  # one tab's failed build must not take the server down
                 print(f"armlab lab: session for client {cid} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+                _tell_failed(client, exc)
         with self._lock:
             self._building.discard(cid)
             left = cid in self._gone or self._stop.is_set()
