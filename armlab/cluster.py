@@ -52,9 +52,12 @@ def check_address(address: str) -> str:
 
 def _quiet_dask_logs() -> None:
     """Dask logs its reconnects and failures at ERROR on stderr; the sweep says in one line what
-    went wrong and what to do, so only Dask's critical messages stay."""
-    for name in ["distributed", *logging.root.manager.loggerDict]:
-        if name == "distributed" or name.startswith("distributed."):
+    went wrong and what to do, so only Dask's critical messages stay. Its client's event loop is
+    tornado's, which logs a scheduler's death as tracebacks of closed streams ("Exception in
+    callback … StreamClosedError", seen once in CI in 3 runs of the scheduler-death test): those
+    go too. Nothing else in these commands runs on tornado."""
+    for name in ["distributed", "tornado", *logging.root.manager.loggerDict]:
+        if name in ("distributed", "tornado") or name.startswith(("distributed.", "tornado.")):
             logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
