@@ -6,11 +6,11 @@ with the presenter's link (:mod:`armlab.lab.roles`) until the presenter hands ov
 ``sandbox``: a session per browser tab, built on that client's GUI and scene when it connects
 (one at a time, on the builder thread) and freed when it disconnects; past ``max_sessions`` a
 tab gets a "lab is full" message instead. Its arms run in the loop process (engine ``process``,
-:mod:`.loop_host`), so this process only draws: each process has a core to itself. One pump thread redraws every session from its loop's
-published status: the scene at 30 Hz, plots at 10 Hz, text at about 4 Hz (sandbox: 20, 10 and
-2.5 Hz), each session's frame grouped into one websocket window, skipping a tab that has not
-taken what it was sent (:mod:`.backlog`). It never touches the simulation — only snapshots and
-the run record.
+:mod:`.loop_host`), so this process only draws: each process has a core to itself. One pump
+thread redraws every session from its loop's published status: the scene at 30 Hz, plots at
+10 Hz, text at about 4 Hz (sandbox: 20, 10 and 2.5 Hz), each session's frame grouped into one
+websocket window, skipping a tab that has not taken what it was sent (:mod:`.backlog`). It
+never touches the simulation — only snapshots and the run record.
 """
 
 from __future__ import annotations

@@ -783,5 +783,6 @@ class LoopGroup:
                 except Exception as exc:  # that session pauses with the reason; the rest run on
                     loop._fail("Simulation error", f"{type(exc).__name__}: {exc}", exc)
                 busy = busy or bool(loop._trial_left)
-            time.sleep(0)  # let GUI callbacks and the pump in between sessions
+            if self._thread is not None:  # no other thread to let in where the owner turns it
+                time.sleep(0)  # let GUI callbacks and the pump in between sessions
         return busy

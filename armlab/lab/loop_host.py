@@ -70,8 +70,8 @@ class RemoteLoop(LoopReader):
 
     # --- commands (any thread) ---------------------------------------------------------------------
     def _call(self, method: str, *args) -> None:
-        if self._lost or self._stopped:
-            return  # its page was told once (the status line and a notice); a click does nothing
+        if self._lost or self._stopped or self._link.broken:
+            return  # its page is told once (the status line and a notice); a click does nothing
         self._link.send(("call", self._lid, method, args))
 
     def set_param(self, name: str, value: object) -> float:
@@ -147,7 +147,7 @@ class RemoteLoop(LoopReader):
         self._push = push
         for ev in events:
             self._events.put(ev)
-        old = self._status
+        old = self._status  # None before the first item, which carries values and program
         self._status = _new_status(**dict(zip(_FIELDS, fields)),
                                    values=old.values if values is None else values,
                                    program=old.program if program is None else program)
@@ -255,14 +255,14 @@ class _Link:
             except (OSError, ValueError):  # the process is gone: the reader tells its loops
                 self.broken = True
                 return
-            except Exception as exc:  # a message that cannot go (unpicklable): drop it alone
+            except Exception:  # a message that cannot go (unpicklable): drop it alone
                 for message in batch:
                     try:
                         self.conn.send([message])
                     except (OSError, ValueError):
                         self.broken = True
                         return
-                    except Exception:
+                    except Exception as exc:
                         print(f"armlab lab: a command for the simulation could not be sent and was "
                               f"dropped ({type(exc).__name__}: {exc})", file=sys.stderr)
             if last:
@@ -351,7 +351,7 @@ class LoopHost:
         return self._link.proc.pid
 
     def new_loop(self, values: dict | None = None, controller: str = "constant",
-                 model_path: str | Path | None = None, tick_s: float | None = None) -> RemoteLoop:
+                 model_path: str | Path | None = None) -> RemoteLoop:
         """A LabLoop made and started in the loop process (a new process if the last one ended);
         raises what making it raised there (a bad value: ParamError)."""
         values = check_setting(values or {}, controller)  # refused here, in one line, as LabLoop would
@@ -367,14 +367,12 @@ class LoopHost:
                 return reply
             dt, record_every, columns, capacity, first = payload
             loop = RemoteLoop(link, lid, model_path, dt, record_every, columns, capacity)
-            loop._status = _new_status(**dict(zip(_FIELDS, first[1])), values=first[2], program=first[3])
             loop._receive(first)
             with link.lock:
                 link.loops[lid] = loop
             return True, loop
 
-        reply = link.request(("new", lid, values, controller,
-                              None if model_path is None else str(model_path), tick_s or self.tick_s),
+        reply = link.request(("new", lid, values, controller, None if model_path is None else str(model_path)),
                              START_TIMEOUT_S, adopt)
         if reply is None:
             link.forget(lid)  # made there after all, later: not left running unseen
@@ -477,9 +475,9 @@ def serve_loops(conn, tick_s: float) -> None:
             else:  # answered once the loop has applied what came before, and published
                 loop._send(lambda: (loop._publish(), replies.append((rid, True))))
         elif kind == "new":
-            _, rid, lid, values, controller, model_path, loop_tick = message
+            _, rid, lid, values, controller, model_path = message
             try:
-                loop = LabLoop(values, controller, model_path, tick_s=loop_tick)
+                loop = LabLoop(values, controller, model_path)  # stepped by the group, at its turn
             except Exception as exc:
                 name = "ParamError" if isinstance(exc, P.ParamError) else type(exc).__name__
                 replies.append((rid, (False, (name, str(exc) if name == "ParamError" else f"{name}: {exc}"))))
